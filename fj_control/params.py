@@ -1,0 +1,304 @@
+"""
+Parameter schemas and ROS 2 params files, without rclpy.
+
+Every core component is built from a frozen dataclass whose fields carry a description and
+a range in their metadata (:func:`param`). The ROS nodes declare exactly these fields as ROS
+parameters, and the offline tools read the same ROS 2 params files, so there is one schema
+per node and one file format for both.
+
+Params-file semantics follow rcl: a file maps node names (``controller``, ``/ns/controller``)
+or the wildcard ``/**`` to ``{ros__parameters: {...}}``; nested mappings flatten to dotted
+names; later files override earlier ones; within one file the wildcard applies first and the
+node's own entry overrides it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+import re
+import typing
+from typing import Any, Iterable, Mapping
+
+import yaml
+
+
+class _Loader(yaml.SafeLoader):
+    """YAML 1.2-style floats: ``1e-3`` is a number (rcl reads it so; PyYAML alone does not)."""
+
+
+_Loader.add_implicit_resolver(
+    'tag:yaml.org,2002:float',
+    re.compile(r'''^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+    |\.[0-9_]+(?:[eE][-+][0-9]+)?
+    |[-+]?\.(?:inf|Inf|INF)
+    |\.(?:nan|NaN|NAN))$''', re.X),
+    list('-+0123456789.'))
+
+
+def load_yaml(text: str) -> Any:
+    """Parse YAML as rcl's params parser does for numbers."""
+    return yaml.load(text, Loader=_Loader)
+
+
+class ParamsError(ValueError):
+    """A parameter value or a params file is invalid; the message names what and why."""
+
+
+def param(default: Any, description: str, *, low: float | None = None,
+          high: float | None = None, choices: tuple[str, ...] | None = None,
+          read_only: bool = False, open_low: bool = False) -> Any:
+    """
+    Declare a dataclass field with the metadata a ROS parameter descriptor needs.
+
+    Parameters
+    ----------
+    default
+        Default value; its type is the parameter's type.
+    description
+        One line for the ROS parameter descriptor and the README.
+    low, high
+        Inclusive range for numbers (``open_low`` makes the lower bound exclusive).
+    choices
+        Allowed strings.
+    read_only
+        True where a change at run time makes no sense (names, rates).
+
+    """
+    meta = {'description': description, 'low': low, 'high': high, 'choices': choices,
+            'read_only': read_only, 'open_low': open_low}
+    if isinstance(default, (list, tuple)):
+        value = tuple(default)
+        return dataclasses.field(default_factory=lambda: value, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def check_field(cls: type, name: str, value: Any) -> Any:
+    """
+    Check one value against the field's type, range and choices; return it normalised.
+
+    Raises
+    ------
+    ParamsError
+        Naming the parameter, the value and the rule it breaks.
+
+    """
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if name not in fields:
+        raise ParamsError(f'unknown parameter {name!r} for {cls.__name__}; known: '
+                          f'{", ".join(sorted(fields))}')
+    f = fields[name]
+    kind = _field_kind(cls, f)
+    value = _coerce(name, value, kind)
+    meta = f.metadata
+    if kind in (float, int):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ParamsError(f'{name} = {value!r}: must be finite')
+        low, high = meta.get('low'), meta.get('high')
+        if low is not None:
+            if meta.get('open_low') and not value > low:
+                raise ParamsError(f'{name} = {value!r}: must be > {low}')
+            if not meta.get('open_low') and not value >= low:
+                raise ParamsError(f'{name} = {value!r}: must be >= {low}')
+        if high is not None and not value <= high:
+            raise ParamsError(f'{name} = {value!r}: must be <= {high}')
+    if kind is tuple:
+        for v in value:
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ParamsError(f'{name} = {list(value)!r}: every entry must be finite')
+    choices = meta.get('choices')
+    if choices is not None and value not in choices:
+        raise ParamsError(f'{name} = {value!r}: must be one of {", ".join(choices)}')
+    return value
+
+
+def _field_kind(cls: type, f: dataclasses.Field) -> type:
+    hints = typing.get_type_hints(cls)
+    hint = hints[f.name]
+    origin = typing.get_origin(hint)
+    if origin is tuple or hint is tuple:
+        return tuple
+    if hint in (float, int, bool, str):
+        return hint
+    raise TypeError(f'{cls.__name__}.{f.name}: unsupported parameter type {hint!r}')
+
+
+def _coerce(name: str, value: Any, kind: type) -> Any:
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        raise ParamsError(f'{name} = {value!r}: must be a bool')
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ParamsError(f'{name} = {value!r}: must be a number')
+        return float(value)
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParamsError(f'{name} = {value!r}: must be an integer')
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise ParamsError(f'{name} = {value!r}: must be a string')
+        return value
+    if isinstance(value, (list, tuple)):
+        if not all(isinstance(v, (int, float, str)) and not isinstance(v, bool) for v in value):
+            raise ParamsError(f'{name} = {value!r}: must be a list of numbers or strings')
+        return tuple(float(v) if isinstance(v, int) else v for v in value)
+    raise ParamsError(f'{name} = {value!r}: must be a list')
+
+
+def build(cls: type, values: Mapping[str, Any], *, strict: bool = True) -> Any:
+    """
+    Build a params dataclass from flat ``name -> value`` pairs, checking each value.
+
+    With ``strict``, names the dataclass does not know are an error (a typo in a params file
+    must not pass silently); otherwise they are ignored.
+    """
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in values.items():
+        if key not in names:
+            if strict:
+                raise ParamsError(f'unknown parameter {key!r} for {cls.__name__}; known: '
+                                  f'{", ".join(sorted(names))}')
+            continue
+        kwargs[key] = check_field(cls, key, value)
+    try:
+        return cls(**kwargs)
+    except ParamsError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ParamsError(str(exc)) from exc
+
+
+def replace(obj: Any, **changes: Any) -> Any:
+    """Return a copy of a params dataclass with checked changes (relations re-validated)."""
+    cls = type(obj)
+    checked = {k: check_field(cls, k, v) for k, v in changes.items()}
+    try:
+        return dataclasses.replace(obj, **checked)
+    except ParamsError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ParamsError(str(exc)) from exc
+
+
+def as_dict(obj: Any) -> dict[str, Any]:
+    """Flat ``name -> value`` of a params dataclass (tuples as lists, for YAML/JSON)."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        out[f.name] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def _flatten(prefix: str, tree: Mapping[str, Any], out: dict[str, Any]) -> None:
+    for key, value in tree.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, Mapping):
+            _flatten(f'{name}.', value, out)
+        else:
+            out[name] = value
+
+
+def _node_keys(node: str, namespace: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    ns = '/' + namespace.strip('/') if namespace.strip('/') else ''
+    wild = ('/**', '**')
+    own = (node, f'/{node}', f'{ns}/{node}', f'{ns}/{node}'.lstrip('/'), f'/**/{node}')
+    return wild, own
+
+
+def read_params_file(path: str | Path) -> dict[str, dict[str, Any]]:
+    """
+    Read a ROS 2 params file into ``{node key: {flat name: value}}``.
+
+    Raises
+    ------
+    ParamsError
+        For a missing file, invalid YAML, or an entry without ``ros__parameters``.
+
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ParamsError(f'cannot read params file {path}: {exc.strerror}') from exc
+    try:
+        doc = load_yaml(text)
+    except yaml.YAMLError as exc:
+        raise ParamsError(f'params file {path} is not valid YAML: {exc}') from exc
+    if doc is None:
+        return {}
+    if not isinstance(doc, Mapping):
+        raise ParamsError(f'params file {path}: top level must map node names to entries')
+    result: dict[str, dict[str, Any]] = {}
+    for key, entry in doc.items():
+        if not isinstance(entry, Mapping) or 'ros__parameters' not in entry:
+            raise ParamsError(f'params file {path}: entry {key!r} has no ros__parameters')
+        flat: dict[str, Any] = {}
+        _flatten('', entry['ros__parameters'] or {}, flat)
+        result[str(key)] = flat
+    return result
+
+
+def node_params(files: Iterable[str | Path], node: str, namespace: str = '/',
+                overrides: Iterable[str] = ()) -> dict[str, Any]:
+    """
+    Merge the parameters that the given params files and ``-p`` overrides set for one node.
+
+    Parameters
+    ----------
+    files
+        Params files in order; later ones win, as repeated ``--params-file`` do.
+    node
+        Node name, e.g. ``controller``.
+    namespace
+        The node's namespace (``/`` for none).
+    overrides
+        ``NODE.PARAM:=VALUE`` strings (values parsed as YAML); ``NODE`` may be ``*``.
+
+    """
+    wild, own = _node_keys(node, namespace)
+    merged: dict[str, Any] = {}
+    for path in files:
+        content = read_params_file(path)
+        for key in wild:
+            merged.update(content.get(key, {}))
+        for key in own:
+            merged.update(content.get(key, {}))
+    for text in overrides:
+        target, name, value = parse_override(text)
+        if target in ('*', node):
+            merged[name] = value
+    return merged
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """
+    Parse ``NODE.PARAM:=VALUE`` into ``(node, param, value)``; VALUE is read as YAML.
+
+    Raises
+    ------
+    ParamsError
+        If the text is not of that form.
+
+    """
+    if ':=' not in text:
+        raise ParamsError(f'override {text!r}: expected NODE.PARAM:=VALUE')
+    lhs, rhs = text.split(':=', 1)
+    if '.' not in lhs:
+        raise ParamsError(f'override {text!r}: expected NODE.PARAM:=VALUE (no node given)')
+    node, name = lhs.split('.', 1)
+    try:
+        value = load_yaml(rhs)
+    except yaml.YAMLError as exc:
+        raise ParamsError(f'override {text!r}: value is not valid YAML') from exc
+    return node, name, value
+
+
+def split_prefixed(values: Mapping[str, Any], prefix: str) -> dict[str, Any]:
+    """Return the entries under ``prefix.`` with the prefix removed."""
+    p = prefix + '.'
+    return {k[len(p):]: v for k, v in values.items() if k.startswith(p)}

@@ -1,0 +1,184 @@
+"""
+The parameter schema of every node: which params dataclasses it declares, under which prefix.
+
+This table is the single source for the ROS nodes (which declare exactly these parameters,
+with their descriptions and ranges) and for the offline tools (which read the same params
+files). A parameter ``p`` of a group with prefix ``g`` is the ROS parameter ``g.p``; the
+empty prefix means top-level names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from fj_control.controller import ControllerParams
+from fj_control.differentiators import DifferentiatorParams
+from fj_control.estimator import EstimatorParams, NominalModel
+from fj_control.params import (build, check_field, node_params, param, ParamsError,
+                               parse_override, read_params_file)
+from fj_control.performance import PerformanceParams
+from fj_control.trajectories import TrajectoryParams
+
+
+@dataclass(frozen=True)
+class LoopParams:
+    """What every node of the graph shares: rate, joint names, clock mode (``/**``)."""
+
+    rate_hz: float = param(1000.0, 'control/sample rate of the loop, Hz', low=1.0,
+                           high=10000.0, read_only=True)
+    link_joint: str = param('fj_link', 'name of the link joint in JointState messages',
+                            read_only=True)
+    motor_joint: str = param('fj_motor', 'name of the motor joint in JointState messages',
+                             read_only=True)
+    lockstep: bool = param(False, 'lockstep simulation: the plant publishes /clock and waits '
+                           'for each command (use with use_sim_time)', read_only=True)
+    step_timeout: float = param(2.0, 'lockstep: a missing message is reported after this '
+                                'long, s', low=0.0, open_low=True)
+
+
+def _plant_groups() -> dict[str, tuple[str, type]]:
+    # fj_sim depends on fj_control, not the reverse: import here, when a schema is asked for.
+    from fj_sim.disturbances import DisturbanceParams
+    from fj_sim.plant import PlantParams
+    from fj_sim.sensors import SensorParams
+    return {'plant': ('', PlantParams),
+            'link_disturbance': ('link_disturbance', DisturbanceParams),
+            'motor_disturbance': ('motor_disturbance', DisturbanceParams),
+            'sensors': ('sensors', SensorParams), 'nominal': ('nominal', NominalModel)}
+
+
+def node_groups(node: str) -> dict[str, tuple[str, type]]:
+    """``group -> (ROS name prefix, params dataclass)`` for one node, loop group included."""
+    if node == 'plant':
+        groups = _plant_groups()
+    elif node == 'estimator':
+        groups = {'estimator': ('', EstimatorParams), 'nominal': ('nominal', NominalModel)}
+    elif node == 'controller':
+        groups = {'controller': ('', ControllerParams), 'nominal': ('nominal', NominalModel),
+                  'performance': ('performance', PerformanceParams),
+                  'differentiator': ('differentiator', DifferentiatorParams)}
+    elif node == 'trajectory':
+        groups = {'trajectory': ('', TrajectoryParams)}
+    else:
+        raise KeyError(f'no parameter schema for node {node!r}')
+    return {'loop': ('', LoopParams), **groups}
+
+
+NODES = ('plant', 'estimator', 'controller', 'trajectory')
+
+
+def _name(prefix: str, field: str) -> str:
+    return f'{prefix}.{field}' if prefix else field
+
+
+def declared_names(node: str) -> dict[str, tuple[str, str, type]]:
+    """Every ROS parameter name of ``node`` -> (group, field name, dataclass)."""
+    out: dict[str, tuple[str, str, type]] = {}
+    for group, (prefix, cls) in node_groups(node).items():
+        for f in fields(cls):
+            name = _name(prefix, f.name)
+            if name in out:
+                raise TypeError(f'{node}: parameter {name} declared twice')
+            out[name] = (group, f.name, cls)
+    return out
+
+
+def build_node(node: str, values: Mapping[str, Any]) -> dict[str, Any]:
+    """
+    Build every params dataclass of ``node`` from flat ROS parameter values.
+
+    Names the node does not declare are ignored, as rclpy ignores overrides for undeclared
+    parameters; :func:`check_files` reports them as typos instead.
+
+    Returns
+    -------
+    dict
+        ``group -> dataclass instance``.
+
+    """
+    groups = node_groups(node)
+    grouped: dict[str, dict[str, Any]] = {group: {} for group in groups}
+    names = declared_names(node)
+    for key, value in values.items():
+        if key in names:
+            group, field, _ = names[key]
+            grouped[group][field] = value
+    out = {}
+    for group, (prefix, cls) in groups.items():
+        try:
+            out[group] = build(cls, grouped[group])
+        except ParamsError as exc:
+            where = f'{prefix}.' if prefix else ''
+            raise ParamsError(f'{node}: {where}{exc}') from exc
+    return out
+
+
+def load_node(files: Iterable[str | Path], node: str, namespace: str = '/',
+              overrides: Iterable[str] = ()) -> dict[str, Any]:
+    """Read params files and ``-p`` overrides and build ``node``'s params dataclasses."""
+    return build_node(node, node_params(files, node, namespace, overrides))
+
+
+def check_files(files: Iterable[str | Path], overrides: Iterable[str] = ()) -> None:
+    """
+    Reject parameters that no node declares (typos), naming file, entry and parameter.
+
+    Raises
+    ------
+    ParamsError
+        For the first unknown name or badly typed value.
+
+    """
+    known = {node: declared_names(node) for node in NODES}
+    every = set().union(*known.values())
+    for path in files:
+        for key, values in read_params_file(path).items():
+            node = key.rsplit('/', 1)[-1]
+            allowed = every if node == '**' else known.get(node)
+            if allowed is None:
+                continue  # an entry for another node (e.g. recorder) is not ours to check
+            for name, value in values.items():
+                if name not in allowed:
+                    raise ParamsError(f'{path}: {key}: unknown parameter {name!r}')
+                if node != '**':
+                    _, field, cls = allowed[name]
+                    check_field(cls, field, value)
+    for text in overrides:
+        target, name, _ = parse_override(text)
+        if target != '*' and target not in known:
+            raise ParamsError(f'override {text!r}: unknown node {target!r}')
+        if target != '*' and name not in known[target]:
+            raise ParamsError(f'override {text!r}: {target} has no parameter {name!r}')
+
+
+def to_ros_parameters(node: str, groups: Mapping[str, Any]) -> dict[str, Any]:
+    """Flat ROS parameter dict of a node's built dataclasses (tuples as lists)."""
+    out = {}
+    for group, obj in groups.items():
+        prefix = node_groups(node)[group][0]
+        for f in fields(obj):
+            value = getattr(obj, f.name)
+            out[_name(prefix, f.name)] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def make_component(node: str, groups: Mapping[str, Any]) -> Any:
+    """Build the core object a node wraps from its params dataclasses."""
+    if node == 'controller':
+        from fj_control.controller import PrescribedPerformanceController
+        return PrescribedPerformanceController(groups['nominal'], groups['controller'],
+                                               groups['performance'],
+                                               groups['differentiator'])
+    if node == 'estimator':
+        from fj_control.estimator import UnknownStateEstimator
+        return UnknownStateEstimator(groups['nominal'], groups['estimator'])
+    if node == 'trajectory':
+        from fj_control.trajectories import Trajectory
+        return Trajectory(groups['trajectory'])
+    if node == 'plant':
+        from fj_sim.plant import FlexibleJointPlant
+        return FlexibleJointPlant(groups['plant'], groups['link_disturbance'],
+                                  groups['motor_disturbance'])
+    raise KeyError(f'no core object for node {node!r}')

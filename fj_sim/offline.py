@@ -1,0 +1,110 @@
+"""
+Offline closed-loop simulator: plant, estimator, trajectory and controller in one process.
+
+The step order is the discrete-time semantics every implementation follows (the node graph
+in lockstep reproduces it exactly). At sample k, t_k = k dt with dt = 1 / rate_hz:
+
+1. the plant is sampled: x_k (through the sensor model) and the torque it applied over
+   [t_{k-1}, t_k) (0 before the first command);
+2. the trajectory gives y_d(t_k), y_d'(t_k), y_d''(t_k);
+3. the estimator advances its filters to t_k and returns delta_hat(t_k);
+4. the controller computes tau_k from x_k, the reference and delta_hat(t_k);
+5. the plant holds tau_k (limited) over [t_k, t_{k+1}).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+import numpy as np
+
+from fj_control.schema import load_node, make_component, NODES
+from fj_sim.sensors import Sensors
+
+SIGNALS = ('time', 'link_angle', 'link_velocity', 'motor_angle', 'motor_velocity',
+           'measured_link_angle', 'measured_link_velocity', 'measured_motor_angle',
+           'measured_motor_velocity', 'reference', 'reference_rate', 'reference_accel',
+           'error', 'bound', 'transformed_error', 'torque_command', 'applied_torque',
+           'link_disturbance_estimate', 'motor_disturbance_estimate', 'link_disturbance',
+           'motor_disturbance', 'spring_torque', 'lambda1', 'lambda2', 'lambda3',
+           'lambda1_rate', 'lambda2_rate', 'lambda3_rate')
+
+
+@dataclass
+class SimulationRun:
+    """Sampled signals of one run (arrays of equal length, one entry per control period)."""
+
+    signals: dict[str, np.ndarray]
+    settling_time: float
+    initial_bound: float
+    dt: float
+    params: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.signals[name]
+
+
+class ClosedLoop:
+    """The four components wired in the documented step order."""
+
+    def __init__(self, groups: Mapping[str, Mapping[str, Any]]):
+        self.groups = groups
+        self.plant = make_component('plant', groups['plant'])
+        self.sensors = Sensors(groups['plant']['sensors'])
+        self.nominal_for_truth = groups['plant']['nominal']
+        self.estimator = make_component('estimator', groups['estimator'])
+        self.trajectory = make_component('trajectory', groups['trajectory'])
+        self.controller = make_component('controller', groups['controller'])
+        self.dt = 1.0 / groups['controller']['loop'].rate_hz
+
+    @classmethod
+    def from_files(cls, files: Iterable[str | Path], overrides: Iterable[str] = (),
+                   namespace: str = '/') -> 'ClosedLoop':
+        """Build from ROS 2 params files and ``NODE.PARAM:=VALUE`` overrides."""
+        files, overrides = list(files), list(overrides)
+        return cls({node: load_node(files, node, namespace, overrides) for node in NODES})
+
+    def run(self, duration: float, progress: Callable[[int, int], None] | None = None,
+            on_step: Callable[[int, dict[str, float]], None] | None = None) -> SimulationRun:
+        """Simulate ``duration`` s; ``on_step(k, sample)`` sees every sample (bag writer)."""
+        dt = self.dt
+        n = int(round(duration / dt)) + 1
+        plant, sensors, est = self.plant, self.sensors, self.estimator
+        traj, ctl = self.trajectory, self.controller
+        model = self.nominal_for_truth
+        rows = {name: np.empty(n) for name in SIGNALS}
+        cols = [rows[name] for name in SIGNALS]
+        every = max(1, n // 100)
+        for k in range(n):
+            t = k * dt
+            state = plant.state
+            meas = sensors.measure(state)
+            applied = plant.applied_torque
+            yd, yd_rate, yd_acc = traj.evaluate(t)
+            d1_hat, d2_hat = est.update(meas[0], meas[1], meas[2], meas[3], applied, dt)
+            tau = ctl.step(t, meas[0], meas[1], meas[2], meas[3], yd, yd_rate, d1_hat, d2_hat,
+                           dt)
+            d1, d2 = plant.lumped_disturbances(model)
+            lam, lam_rate = ctl.virtual_controls, ctl.virtual_control_rates
+            values = (t, state[0], state[1], state[2], state[3], meas[0], meas[1], meas[2],
+                      meas[3], yd, yd_rate, yd_acc, state[0] - yd, ctl.bound,
+                      ctl.transformed_error, tau, applied, d1_hat, d2_hat, d1, d2,
+                      plant.spring_torque(), lam[0], lam[1], lam[2], lam_rate[0], lam_rate[1],
+                      lam_rate[2])
+            for col, v in zip(cols, values):
+                col[k] = v
+            if on_step is not None:
+                on_step(k, dict(zip(SIGNALS, values)))
+            if progress is not None and k % every == 0:
+                progress(k, n)
+            plant.step(tau, dt)
+        perf = ctl.performance
+        return SimulationRun(rows, perf.settling_time, perf.evaluate(0.0)[0], dt)
+
+
+def simulate(files: Iterable[str | Path], duration: float, overrides: Iterable[str] = ()
+             ) -> SimulationRun:
+    """Build a closed loop from params files and run it for ``duration`` s."""
+    return ClosedLoop.from_files(files, overrides).run(duration)
