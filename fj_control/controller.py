@@ -34,8 +34,7 @@ from fj_control.performance import make_performance, PerformanceFunction, Perfor
 
 @dataclass(frozen=True)
 class ControllerParams:
-    """Gains and limits of the controller node (``performance.*`` and ``differentiator.*``
-    are separate groups)."""
+    """Gains and limits of the controller node (performance/differentiator: own groups)."""
 
     method: str = param('ppc', 'ppc: prescribed-performance backstepping (M1-M3, the '
                         'performance function picks which); pd: the PD baseline M4',
@@ -90,8 +89,12 @@ class PrescribedPerformanceController:
         self.outside_bound = False
 
     def reset(self) -> None:
-        """Restart: the next step is t = 0 of the performance function and re-seeds the
-        differentiators from their inputs."""
+        """
+        Restart the controller.
+
+        The next step is t = 0 of the performance function and starts the differentiators
+        from their inputs again.
+        """
         self.start_time = None
 
     def step(self, t: float, x1: float, x2: float, x3: float, x4: float,

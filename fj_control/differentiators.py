@@ -109,8 +109,11 @@ class _Differentiator:
         raise NotImplementedError
 
     def start(self, r: float, r_dot: float) -> None:
-        """Start in the steady state for an input through r with slope r_dot: v2 = r_dot and
-        v1 = r + ramp_offset(r_dot), so a ramp input is tracked from the first step."""
+        """
+        Start in the steady state for an input through r with slope r_dot.
+
+        v2 = r_dot and v1 = r + ramp_offset(r_dot), so a ramp is tracked from the first step.
+        """
         self.v1, self.v2, self.r_prev = r + self.ramp_offset(r_dot), r_dot, r
 
     def step(self, r: float, dt: float) -> float:
@@ -191,7 +194,7 @@ class Mtd(_Differentiator):
         self._r2 = speed * speed
 
     def ramp_offset(self, r_dot: float) -> float:
-        """e = -r_dot / R balances Eq.(65) for a ramp (the powers are odd)."""
+        """E = -r_dot / R balances Eq.(65) for a ramp (the powers are odd)."""
         return -r_dot / self.speed
 
     def rates(self, v1: float, v2: float, r: float) -> tuple[float, float]:
@@ -210,7 +213,7 @@ class Smtd(_Differentiator):
         self.lam, self.beta = lam, beta
 
     def ramp_offset(self, r_dot: float) -> float:
-        """A ramp is tracked with e = 0 and x2 = r_dot."""
+        """Return 0: a ramp is tracked with e = 0 and x2 = r_dot."""
         return 0.0
 
     def rates(self, v1: float, v2: float, r: float) -> tuple[float, float]:

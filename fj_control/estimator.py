@@ -26,7 +26,7 @@ from fj_control.params import param
 
 @dataclass(frozen=True)
 class NominalModel:
-    """Nominal model of Eq.(3); shared by estimator and controller (``nominal.*``, under ``/**`` in params files)."""
+    """Nominal model of Eq.(3), shared by estimator and controller (``nominal.*``)."""
 
     link_inertia: float = param(0.45, 'I_m: nominal link inertia, kg m^2', low=0.0,
                                 open_low=True)
@@ -43,7 +43,7 @@ class EstimatorParams:
     filter_constant: float = param(0.01, 'k: low-pass filter time constant of Eq.(5), s',
                                    low=0.0, open_low=True)
     filter_initialization: str = param('measurement', 'filter start: measurement (x_f(0) = '
-                                       'x(0)) or zero (the paper\'s x_f(0) = 0)',
+                                       "x(0)) or zero (the paper's x_f(0) = 0)",
                                        choices=('measurement', 'zero'))
 
 

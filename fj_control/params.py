@@ -14,12 +14,13 @@ node's own entry overrides it.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 import dataclasses
 import math
 from pathlib import Path
 import re
 import typing
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import yaml
 
@@ -30,11 +31,11 @@ class _Loader(yaml.SafeLoader):
 
 _Loader.add_implicit_resolver(
     'tag:yaml.org,2002:float',
-    re.compile(r'''^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
     |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
     |\.[0-9_]+(?:[eE][-+][0-9]+)?
     |[-+]?\.(?:inf|Inf|INF)
-    |\.(?:nan|NaN|NAN))$''', re.X),
+    |\.(?:nan|NaN|NAN))$""", re.X),
     list('-+0123456789.'))
 
 
@@ -65,6 +66,8 @@ def param(default: Any, description: str, *, low: float | None = None,
         Allowed strings.
     read_only
         True where a change at run time makes no sense (names, rates).
+    open_low
+        Make the lower bound exclusive.
 
     """
     meta = {'description': description, 'low': low, 'high': high, 'choices': choices,

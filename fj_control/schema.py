@@ -9,15 +9,23 @@ empty prefix means top-level names.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 from fj_control.controller import ControllerParams
 from fj_control.differentiators import DifferentiatorParams
 from fj_control.estimator import EstimatorParams, NominalModel
-from fj_control.params import (build, check_field, node_params, param, ParamsError,
-                               parse_override, read_params_file)
+from fj_control.params import (
+    build,
+    check_field,
+    node_params,
+    param,
+    ParamsError,
+    parse_override,
+    read_params_file,
+)
 from fj_control.performance import PerformanceParams
 from fj_control.trajectories import TrajectoryParams
 

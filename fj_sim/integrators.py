@@ -10,7 +10,7 @@ than small numpy arrays at this size.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 State = tuple[float, ...]
 Dynamics = Callable[[float, State, float], State]

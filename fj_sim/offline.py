@@ -4,6 +4,9 @@ Offline closed-loop simulator: plant, estimator, trajectory and controller in on
 The step order is the discrete-time semantics every implementation follows (the node graph
 in lockstep reproduces it exactly). At sample k, t_k = k dt with dt = 1 / rate_hz:
 
+The period is rounded to whole nanoseconds (dt_ns), and t_k = k dt_ns 1e-9 s, the same
+number a node computes from a /clock stamp.
+
 1. the plant is sampled: x_k (through the sensor model) and the torque it applied over
    [t_{k-1}, t_k) (0 before the first command);
 2. the trajectory gives y_d(t_k), y_d'(t_k), y_d''(t_k);
@@ -14,9 +17,10 @@ in lockstep reproduces it exactly). At sample k, t_k = k dt with dt = 1 / rate_h
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +50,11 @@ class SimulationRun:
         return self.signals[name]
 
 
+def period_ns(rate_hz: float) -> int:
+    """Control period in whole nanoseconds for a rate in Hz."""
+    return int(round(1e9 / rate_hz))
+
+
 class ClosedLoop:
     """The four components wired in the documented step order."""
 
@@ -57,11 +66,12 @@ class ClosedLoop:
         self.estimator = make_component('estimator', groups['estimator'])
         self.trajectory = make_component('trajectory', groups['trajectory'])
         self.controller = make_component('controller', groups['controller'])
-        self.dt = 1.0 / groups['controller']['loop'].rate_hz
+        self.dt_ns = period_ns(groups['controller']['loop'].rate_hz)
+        self.dt = self.dt_ns * 1e-9
 
     @classmethod
     def from_files(cls, files: Iterable[str | Path], overrides: Iterable[str] = (),
-                   namespace: str = '/') -> 'ClosedLoop':
+                   namespace: str = '/') -> ClosedLoop:
         """Build from ROS 2 params files and ``NODE.PARAM:=VALUE`` overrides."""
         files, overrides = list(files), list(overrides)
         return cls({node: load_node(files, node, namespace, overrides) for node in NODES})
@@ -77,8 +87,9 @@ class ClosedLoop:
         rows = {name: np.empty(n) for name in SIGNALS}
         cols = [rows[name] for name in SIGNALS]
         every = max(1, n // 100)
+        dt_ns = self.dt_ns
         for k in range(n):
-            t = k * dt
+            t = k * dt_ns * 1e-9
             state = plant.state
             meas = sensors.measure(state)
             applied = plant.applied_torque

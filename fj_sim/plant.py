@@ -69,7 +69,7 @@ class FlexibleJointPlant:
         self.applied_torque = 0.0
 
     def limit(self, torque: float) -> float:
-        """The torque the actuator can apply for a command."""
+        """Return the torque the actuator can apply for a command."""
         lim = self.params.torque_limit
         if lim > 0.0:
             return max(-lim, min(lim, torque))
@@ -112,7 +112,7 @@ class FlexibleJointPlant:
 
     def lumped_disturbances(self, model: NominalModel) -> tuple[float, float]:
         """
-        True delta1, delta2 of Eq.(2) now, relative to the nominal ``model``, N m.
+        Return the true delta1, delta2 of Eq.(2) now, relative to the nominal ``model``, N m.
 
         Eq.(3) gives delta1 = -I_m q'' - K_m (q - theta) and
         delta2 = tau - J_m theta'' + K_m (q - theta), with the accelerations under the torque

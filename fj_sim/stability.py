@@ -17,8 +17,9 @@ closes, and how fast the differentiators must be for the loop to stay stable at 
 from __future__ import annotations
 
 import cmath
+from collections.abc import Mapping
 import dataclasses
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 

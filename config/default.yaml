@@ -1,0 +1,78 @@
+# fj default configuration: the Section 5 plant, y_d = sin 2t, M1 (EFTPF + ISTD) with gains
+# chosen by the frozen-time stability analysis of the README ("Why the paper's parameters
+# lose the bound"): the paper's rho (rho0 = 1, rho_inf = 0.02, alpha = 2, T1 = 0.5 s) and
+# estimator (k = 0.01) are kept; k1, k2 damp the epsilon1-epsilon2 mode whose frequency grows
+# like 1/(rho sqrt(I_m)), and the differentiators are fast enough (R = 600 1/s) that their
+# lag does not undo that damping at rho_inf.  Override files (config/scenario_*.yaml,
+# config/method_*.yaml) change one aspect; later files win.
+/**:
+  ros__parameters:
+    rate_hz: 1000.0            # control period 1 ms, the node graph's timer rate
+    link_joint: fj_link
+    motor_joint: fj_motor
+    nominal:                   # what the estimator and controller know (Eq.(3))
+      link_inertia: 0.45       # I_m, kg m^2
+      motor_inertia: 0.062     # J_m, kg m^2
+      stiffness: 15.0          # K_m, N m/rad
+
+plant:
+  ros__parameters:
+    link_inertia: 0.495        # I = 1.1 I_m (Section 5: delta1 contains 0.1 I_m q'')
+    motor_inertia: 0.0682      # J = 1.1 J_m
+    stiffness: 16.5            # K = 1.1 K_m
+    gravity_torque: 5.0        # mgl in 1/2 mgl sin q, N m
+    link_coulomb: 0.1          # 0.1 sgn(q'), N m
+    motor_coulomb: 0.1         # 0.1 sgn(theta'), N m
+    link_viscous: 0.0
+    motor_viscous: 0.0
+    torque_limit: 0.0          # no actuator limit in the simulated plant
+    substeps: 4                # RK4 steps of 0.25 ms per control period
+    link_disturbance:          # d1 = 0.1 sin t
+      sine_amplitudes: [0.1]
+      sine_frequencies: [1.0]
+      sine_phases: [0.0]
+    motor_disturbance:         # d2 = 0.1 sin t
+      sine_amplitudes: [0.1]
+      sine_frequencies: [1.0]
+      sine_phases: [0.0]
+
+estimator:
+  ros__parameters:
+    filter_constant: 0.01      # k of Eq.(5), s
+    filter_initialization: measurement
+
+controller:
+  ros__parameters:
+    method: ppc
+    k1: 10.0                   # paper: 2
+    k2: 30.0                   # paper: 5
+    k3: 15.0
+    k4: 10.0
+    torque_limit: 5000.0       # above the start-up peak; see README for the smallest limit
+    performance:
+      kind: eftpf
+      initial_bound: 1.0
+      final_bound: 0.02
+      settling_time: 0.5
+      alpha: 2.0
+    differentiator:
+      kind: istd
+      speed: 600.0             # R; paper: 50
+      a1: 5.0
+      b1: 5.0
+      c1_numerator: 5
+      c1_denominator: 3
+      a2: 5.0
+      b2: 5.0
+      c2_numerator: 5
+      c2_denominator: 3
+      substeps: 4              # R h = 0.15 per RK4 sub-step
+      initialization: difference
+
+trajectory:
+  ros__parameters:
+    kind: sine
+    amplitude: 1.0
+    frequency: 2.0             # y_d = sin 2t
+    phase: 0.0
+    offset: 0.0

@@ -1,0 +1,79 @@
+"""
+The topic contract of the node graph: names, types, QoS, and message layouts.
+
+No rclpy here: the offline simulator writes bags with these topics and layouts, the nodes
+publish them, and the analyser reads them. All names are relative, so ``__ns`` and remapping
+apply (``/clock`` excepted, which ROS defines as global). The README's topic table is the
+human-readable form of ``TOPICS``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+JOINT_STATE = 'sensor_msgs/msg/JointState'
+FLOAT64 = 'std_msgs/msg/Float64'
+CLOCK = 'rosgraph_msgs/msg/Clock'
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One row of the topic table."""
+
+    name: str
+    type_name: str
+    publisher: str
+    subscribers: tuple[str, ...]
+    units: str
+    meaning: str
+    reliable: bool = True
+    depth: int = 10
+
+
+TOPICS: tuple[Topic, ...] = (
+    Topic('joint_states', JOINT_STATE, 'plant / joint driver', ('estimator', 'controller'),
+          'rad, rad/s, N m',
+          'name [link_joint, motor_joint] (any order, extra joints ignored); position q, '
+          "theta; velocity q', theta'; effort: link = spring torque K(theta - q), motor = "
+          'torque actually applied over the period that ends at the stamp'),
+    Topic('torque_command', FLOAT64, 'controller', ('plant / joint driver',), 'N m',
+          'motor torque to hold until the next command (within +-torque_limit)'),
+    Topic('reference', JOINT_STATE, 'trajectory', ('controller',), 'rad, rad/s, rad/s^2',
+          "name [link_joint]; position y_d, velocity y_d', effort y_d'' (an acceleration, "
+          'not a torque)'),
+    Topic('disturbance_estimate', JOINT_STATE, 'estimator', ('controller',), 'N m',
+          'name [link_joint, motor_joint]; effort [delta1_hat, delta2_hat] of Eq.(14); '
+          'stamp = stamp of the joint state it was computed from'),
+    Topic('disturbance_true', JOINT_STATE, 'plant (simulation only)', (), 'N m',
+          'name [link_joint, motor_joint]; effort [delta1, delta2], the true lumped '
+          'disturbances of Eq.(2) (for the estimator metrics)'),
+    Topic('tracking_error', FLOAT64, 'controller', (), 'rad', 'e = q - y_d'),
+    Topic('performance_bound', FLOAT64, 'controller', (), 'rad', 'rho(t), Eq.(20)'),
+    Topic('transformed_error', FLOAT64, 'controller', (), '1', 'epsilon1 of Eq.(25)'),
+    Topic('/clock', CLOCK, 'plant (lockstep only)', ('all nodes',), 's',
+          'simulation time; the plant advances it one control period per step'),
+)
+
+TOPIC_TYPES = {t.name: t.type_name for t in TOPICS}
+
+
+def stamp(ns: int) -> dict[str, int]:
+    """builtin_interfaces/Time as a plain mapping from integer nanoseconds."""
+    return {'sec': ns // 1_000_000_000, 'nanosec': ns % 1_000_000_000}
+
+
+def joint_state(ns: int, names: list[str], position: list[float], velocity: list[float],
+                effort: list[float]) -> dict:
+    """sensor_msgs/JointState as a plain mapping (the bag writer's input)."""
+    return {'header': {'stamp': stamp(ns), 'frame_id': ''}, 'name': names,
+            'position': position, 'velocity': velocity, 'effort': effort}
+
+
+def float64(value: float) -> dict:
+    """std_msgs/Float64 as a plain mapping."""
+    return {'data': value}
+
+
+def clock(ns: int) -> dict:
+    """rosgraph_msgs/Clock as a plain mapping."""
+    return {'clock': stamp(ns)}

@@ -1,0 +1,52 @@
+# shellcheck shell=bash
+# Environment for every process of this project that starts DDS (nodes, tests, tools).
+# Source it, do not run it:   source scripts/env.sh
+#
+#   ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST  discovery stays on this machine's loopback
+#   RMW_IMPLEMENTATION=rmw_fastrtps_cpp      the middleware requirements/jazzy.txt installs
+#   ROS_DOMAIN_ID                            FJ_DOMAIN_ID if set, else derived from this
+#                                            shell's process id (1..100), so that concurrent
+#                                            sessions on one machine do not see each other
+#   PATH                                     <venv>/bin first (venv: FJ_VENV or <repo>/.venv)
+#
+# Works when sourced from bash or zsh; from another shell set FJ_ROOT to the repository first.
+
+if [ -n "${BASH_VERSION:-}" ]; then
+    _fj_env_file="${BASH_SOURCE[0]}"
+elif [ -n "${ZSH_VERSION:-}" ]; then
+    # shellcheck disable=SC2296
+    _fj_env_file="${(%):-%x}"
+else
+    _fj_env_file="${FJ_ROOT:-.}/scripts/env.sh"
+fi
+FJ_ROOT="$(cd "$(dirname "$_fj_env_file")/.." && pwd)"
+export FJ_ROOT
+unset _fj_env_file
+
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
+
+if [ -n "${FJ_DOMAIN_ID:-}" ]; then
+    case "$FJ_DOMAIN_ID" in
+        *[!0-9]*) _fj_valid=0 ;;
+        *) if [ "$FJ_DOMAIN_ID" -le 101 ]; then _fj_valid=1; else _fj_valid=0; fi ;;
+    esac
+    if [ "$_fj_valid" = 0 ]; then
+        unset _fj_valid
+        echo "scripts/env.sh: FJ_DOMAIN_ID must be an integer 0..101, got '$FJ_DOMAIN_ID'" >&2
+        return 1
+    fi
+    unset _fj_valid
+    ROS_DOMAIN_ID="$FJ_DOMAIN_ID"
+else
+    ROS_DOMAIN_ID=$(( $$ % 100 + 1 ))
+fi
+export ROS_DOMAIN_ID
+
+_fj_venv_bin="${FJ_VENV:-$FJ_ROOT/.venv}/bin"
+case ":$PATH:" in
+    *":$_fj_venv_bin:"*) ;;
+    *) PATH="$_fj_venv_bin:$PATH" ;;
+esac
+export PATH
+unset _fj_venv_bin

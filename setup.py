@@ -1,0 +1,58 @@
+"""
+Setuptools build of the ROS 2 package fj_control (build type ament_python).
+
+The ROS package fj_control holds two Python packages: fj_control (estimator, controller,
+trajectories, nodes, tools) and fj_sim (the simulated plant). colcon installs the console
+scripts into lib/fj_control (setup.cfg), where ``ros2 run fj_control <name>`` looks for them;
+``pip install -e .`` puts the same scripts into the venv's bin directory.
+"""
+
+from glob import glob
+import os
+
+from setuptools import find_packages, setup
+
+PACKAGE_NAME = 'fj_control'
+
+
+def _share(subdir, pattern):
+    """Return a data_files entry installing files matching pattern into share/<pkg>/subdir."""
+    return (os.path.join('share', PACKAGE_NAME, subdir), sorted(glob(pattern)))
+
+
+setup(
+    name=PACKAGE_NAME,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*']),
+    data_files=[
+        # Marker in the ament resource index: how ros2 and ament_index find the package.
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE_NAME]),
+        ('share/' + PACKAGE_NAME, ['package.xml']),
+        _share('config', 'config/*.yaml'),
+        _share('launch', 'launch/*.py'),
+    ],
+    zip_safe=True,
+    maintainer='fj maintainers',
+    maintainer_email='fj-maintainers@fjrobotics.org',
+    description='Prescribed-performance backstepping control of one flexible robot joint.',
+    license='Apache-2.0',
+    python_requires='>=3.10',
+    entry_points={
+        'console_scripts': [
+            # ROS 2 nodes (ros2 run fj_control <name>)
+            'plant = fj_sim.nodes.plant_node:main',
+            'estimator = fj_control.nodes.estimator_node:main',
+            'controller = fj_control.nodes.controller_node:main',
+            'trajectory = fj_control.nodes.trajectory_node:main',
+            'recorder = fj_control.nodes.recorder_node:main',
+            # Command-line tools
+            'fj-simulate = fj_control.cli.simulate:main',
+            'fj-paper = fj_control.cli.paper:main',
+            'fj-run = fj_control.cli.run:main',
+            'fj-analyze = fj_control.cli.analyze:main',
+            'fj-replay = fj_control.cli.replay:main',
+            'fj-bag = fj_control.cli.bag:main',
+            'fj-bench = fj_control.cli.bench:main',
+        ],
+    },
+)
