@@ -23,6 +23,7 @@ key                            meaning
 ``divergence_time``            first such t, or None
 ``estimator_rms_error_link``   RMS(delta1_hat - delta1), where the truth is known
 ``estimator_rms_error_motor``  RMS(delta2_hat - delta2), where the truth is known
+``estimator_rms_error_*_after_T1``  the same over t >= T1
 =============================  =============================================================
 """
 
@@ -112,6 +113,12 @@ def compute_metrics(time: np.ndarray, error: np.ndarray, bound: np.ndarray,
                                                   - np.asarray(disturbance[0]))
         result['estimator_rms_error_motor'] = _rms(np.asarray(disturbance_estimate[1])
                                                    - np.asarray(disturbance[1]))
+        # The start-up transient dominates the whole-run figure; after T1 shows the steady
+        # estimation quality.
+        result['estimator_rms_error_link_after_T1'] = _rms(
+            np.asarray(disturbance_estimate[0])[after_t1] - np.asarray(disturbance[0])[after_t1])
+        result['estimator_rms_error_motor_after_T1'] = _rms(
+            np.asarray(disturbance_estimate[1])[after_t1] - np.asarray(disturbance[1])[after_t1])
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
             for k, v in result.items()}
 

@@ -41,7 +41,7 @@ RATE_HZ = 1000
 FLUSH_INTERVAL_S = 0.5
 RUN_S = 2.0
 
-CHILD = textwrap.dedent('''
+CHILD = textwrap.dedent("""
     import sys, time
     from fj_control.bag import BagWriter
 
@@ -65,7 +65,7 @@ CHILD = textwrap.dedent('''
         delay = start + i * period - time.monotonic()
         if delay > 0:
             time.sleep(delay)
-''')
+""")
 
 
 def _child_env():
@@ -144,7 +144,7 @@ def test_sigkill_loses_at_most_about_the_flush_interval(tmp_path):
 
 @pytest.fixture(scope='module')
 def finished(tmp_path_factory):
-    """A small closed bag with several chunks, metadata and an attachment."""
+    """Return a small closed bag with several chunks, metadata and an attachment."""
     path = tmp_path_factory.mktemp('src') / 'done'
     with BagWriter(path, chunk_size=2048, fsync=False, custom_data={'who': 'test'}) as bag:
         bag.add_topic('joint_states', JOINT_STATE)
@@ -188,7 +188,7 @@ def test_repair_keeps_every_complete_message_before_any_cut(finished, tmp_path):
         counts.append(len(got))
         src.unlink()
     assert counts == sorted(counts) and counts[-1] == len(original)
-    assert 0 < counts[0] < len(original)
+    assert counts[0] == 0 and sum(0 < c < len(original) for c in counts) >= 6
 
 
 def test_repair_recovers_metadata_attachments_and_custom_data(finished, tmp_path):
@@ -230,6 +230,29 @@ def test_repair_of_file_killed_before_any_chunk(tmp_path):
     assert result.messages == {'x': 0} and result.channels == 1
     with open_bag(tmp_path / 'early') as bag:
         assert bag.summary().topics['x'].type_name == FLOAT64
+
+
+def test_repair_file_of_another_writer(tmp_path):
+    """Schemas and channels inside chunks (mcap_ros2's writer) are recovered too."""
+    from mcap_ros2.writer import Writer
+
+    from fj_control.bag import schema_text
+
+    path = tmp_path / 'other.mcap'
+    with open(path, 'wb') as fh:
+        writer = Writer(fh, chunk_size=512)
+        schema = writer.register_msgdef(FLOAT64, schema_text(FLOAT64))
+        for i in range(400):
+            writer.write_message('torque_command', schema, {'data': float(i)}, log_time=i,
+                                 publish_time=i, sequence=i)
+        writer.finish()
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 2])
+    result = repair(path)
+    assert 0 < result.messages['torque_command'] < 400
+    with open_bag(path) as bag:
+        values = [m.message.data for m in bag.messages()]
+    assert values == [float(i) for i in range(len(values))]
 
 
 def test_repair_errors(tmp_path):

@@ -16,6 +16,7 @@ from pathlib import Path
 import struct
 import subprocess
 import sys
+import zlib
 
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
@@ -66,9 +67,9 @@ class Written:
     """What the fixture wrote: per topic a list of (log, publish, fields)."""
 
     path: Path
-    joint_states: list
-    torque: list
-    clock: list
+    joint_states: list[tuple[int, int, dict]]
+    torque: list[tuple[int, int, dict]]
+    clock: list[tuple[int, int, dict]]
 
 
 def _stamp(ns):
@@ -230,6 +231,19 @@ def test_mcap_structure(bag):
         assert [seq for _, _, seq, _ in got] == list(range(1, N + 1))
     assert [d.data for *_, d in seen['torque_command']] == [w[2]['data'] for w in bag.torque]
     assert seen['joint_states'][3][3].position == bag.joint_states[3][2]['position']
+
+
+def test_mcap_footer_and_summary_crc(bag):
+    data = _mcap_file(bag).read_bytes()
+    magic = b'\x89MCAP0\r\n'
+    assert data.startswith(magic) and data.endswith(magic)
+    footer = data[-8 - 29:-8]
+    opcode, length, summary_start, offset_start, crc = struct.unpack('<BQQQI', footer)
+    assert (opcode, length) == (0x02, 20)
+    assert summary_start < offset_start < len(data) - 8 - 29
+    # MCAP spec: CRC32 from the start of the summary through summary_offset_start.
+    assert crc == zlib.crc32(data[summary_start:len(data) - 8 - 4])
+    assert data[summary_start - 13] == 0x0F  # DataEnd record right before the summary
 
 
 def test_metadata_yaml(bag):
@@ -403,6 +417,8 @@ def test_writer_errors(tmp_path):
         writer.write_serialized('x', b'', -1)
     with pytest.raises(BagWriteError):
         writer.write_serialized('x', b'', 1.5)
+    with pytest.raises(BagWriteError, match='bytes-like'):
+        writer.write_serialized('x', 'text', 2)
     with pytest.raises(EncodeError, match='Float64'):
         writer.write_message('x', {'data': 'not a number'}, 1)
     with pytest.raises(BagError, match='already added'):

@@ -9,7 +9,7 @@ rosbag2 stores in the MCAP ``rosbag2`` metadata record as ``serialized_metadata`
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 import os
 from pathlib import Path
@@ -221,8 +221,3 @@ def custom_data_from_metadata(meta: Mapping[str, Any]) -> dict[str, str]:
     if not isinstance(data, Mapping):
         return {}
     return {str(k): str(v) for k, v in data.items()}
-
-
-def file_names(bag_dir: Path, names: Sequence[str]) -> list[Path]:
-    """Resolve ``relative_file_paths`` entries against the bag directory."""
-    return [bag_dir / Path(name).name for name in names]

@@ -290,6 +290,9 @@ class BagReader:
             self._reader: SeekingReader = make_reader(self._fh)  # type: ignore[assignment]
             self._summary: Summary = self._read_summary()
             self._header = self._reader.get_header()
+        except (McapError, struct.error, EOFError) as exc:
+            self._fh.close()
+            raise CorruptBagError(f'{self.mcap_path}: cannot read the header: {exc!r}') from None
         except BaseException:
             self._fh.close()
             raise

@@ -209,8 +209,13 @@ class McapFileWriter:
                 f'cannot write message on {state.topic!r} (log_time={log_time_ns!r}, '
                 f'publish_time={publish_time_ns!r}, sequence={sequence!r}): times must be '
                 f'integer nanoseconds in [0, 2**64): {exc}') from None
-        buf += head
-        buf += data
+        try:
+            buf += head
+            buf += data
+        except TypeError:
+            del buf[offset:]  # never leave half a record in the chunk
+            raise BagWriteError(f'message data on {state.topic!r} must be bytes-like, not '
+                                f'{type(data).__name__}') from None
         index = state.index
         index.append(log_time_ns)
         index.append(offset)
@@ -432,7 +437,6 @@ class BagWriter:
         if self.path.is_dir() and ((self.path / METADATA_FILE).exists()
                                    or any(self.path.glob('*.mcap'))):
             raise BagExistsError(f'{self.path} already holds a bag; choose a new directory')
-        self.path.mkdir(parents=True, exist_ok=True)
         self.file_name = f'{self.path.resolve().name}_0.mcap'
         self.custom_data = {str(k): str(v) for k, v in (custom_data or {}).items()}
         self._topics: dict[str, TopicInfo] = {}
@@ -441,10 +445,14 @@ class BagWriter:
         self._definitions: dict[str, MessageDefinition] = {}
         self._encoders: dict[str, Callable[[Any], bytes]] = {}
         self._closed = False
-        self._file = McapFileWriter(self.path / self.file_name, chunk_size=chunk_size,
-                                    flush_interval_s=flush_interval_s, fsync=fsync,
-                                    after_flush=self._write_metadata_yaml)
-        self._write_metadata_yaml()
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            self._file = McapFileWriter(self.path / self.file_name, chunk_size=chunk_size,
+                                        flush_interval_s=flush_interval_s, fsync=fsync,
+                                        after_flush=self._write_metadata_yaml)
+            self._write_metadata_yaml()
+        except OSError as exc:
+            raise BagWriteError(f'cannot create bag {self.path}: {exc}') from exc
 
     # -- topics ----------------------------------------------------------------------------
 

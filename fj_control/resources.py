@@ -1,0 +1,23 @@
+"""Where the package's shipped files (config/, launch/) are, in a source tree or installed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+import sys
+
+
+def share_dir() -> Path:
+    """The directory holding ``config/``: the source tree, else the installed share dir."""
+    source = Path(__file__).resolve().parents[1]
+    if (source / 'config' / 'default.yaml').is_file():
+        return source
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        return Path(get_package_share_directory('fj_control'))
+    except (ImportError, LookupError, ValueError):
+        return Path(sys.prefix) / 'share' / 'fj_control'
+
+
+def config_dir() -> Path:
+    """The shipped params files."""
+    return share_dir() / 'config'
