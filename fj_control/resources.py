@@ -7,7 +7,7 @@ import sys
 
 
 def share_dir() -> Path:
-    """The directory holding ``config/``: the source tree, else the installed share dir."""
+    """Return the directory holding ``config/``: the source tree, else the share dir."""
     source = Path(__file__).resolve().parents[1]
     if (source / 'config' / 'default.yaml').is_file():
         return source
@@ -19,5 +19,5 @@ def share_dir() -> Path:
 
 
 def config_dir() -> Path:
-    """The shipped params files."""
+    """Return the directory of the shipped params files."""
     return share_dir() / 'config'

@@ -72,7 +72,7 @@ def performance_section(out: Path) -> str:
         ax.plot(t, v, label=name)
         hit = t[np.argmax(np.abs(v - 0.02) < 1e-9)] if np.any(np.abs(v - 0.02) < 1e-9) else None
         vals = ' | '.join(f'{f.evaluate(x)[0]:.3f}' for x in (0.0, 1.0, 2.0, 3.0, 4.0))
-        rows.append(f'| {name} | {vals} | {"%.2f s" % hit if hit is not None else "never"} |')
+        rows.append(f'| {name} | {vals} | {f"{hit:.2f} s" if hit is not None else "never"} |')
     ax.set_xlabel('t [s]')
     ax.set_ylabel('bound')
     ax.legend(fontsize=7)
@@ -129,7 +129,7 @@ def differentiator_section(out: Path) -> str:
             inside = np.abs(err) < 0.05
             settle = float(t[np.argmax(inside)]) if inside.any() else None
             late = t >= 1.0
-            rows.append(f'| {name} | {"%.3f s" % settle if settle is not None else "never"} | '
+            rows.append(f'| {name} | {f"{settle:.3f} s" if settle is not None else "never"} | '
                         f'{np.sqrt(np.mean(err[late] ** 2)):.4f} | '
                         f'{np.max(np.abs(err[late])):.4f} |')
             ax[0].plot(t, est, label=name, lw=0.8)
@@ -263,7 +263,7 @@ def stability_section() -> tuple[str, dict]:
     f = Eftpf(1.0, 0.02, 0.5, 2.0)
     points = [(1.0, 0.0), (0.1, 0.0), (0.05, 0.0), (0.02, 0.0)]
     points += [f.evaluate(t) for t in (0.15, 0.3, 0.37, 0.45)]
-    lines = ['## Why the paper\'s parameters lose the bound', '',
+    lines = ["## Why the paper's parameters lose the bound", '',
              'Spectral radius of the sampled closed loop linearised at e = 0 with rho and '
              'rho_dot frozen (fj_sim/stability.py); > 1 means the loop is unstable there. '
              'Re s* is the growth rate (1/s) of the least stable mode.', '',
