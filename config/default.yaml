@@ -66,7 +66,7 @@ controller:
       b2: 5.0
       c2_numerator: 5
       c2_denominator: 3
-      substeps: 4              # R h = 0.15 per RK4 sub-step
+      substeps: 2              # R h = 0.3 per RK4 sub-step (1 is not enough: README)
       initialization: difference
 
 trajectory:

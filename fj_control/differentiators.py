@@ -183,6 +183,39 @@ class Istd(_Differentiator):
         s2 = copysign((self._ha2 * abs(tanh(self._hb2 * w))) ** self.c2, w)
         return v2, self._r2 * (-e - s1 - w - s2)
 
+    def step(self, r: float, dt: float) -> float:
+        """Advance one sample period (the shared rule, with Eq.(49) inlined for speed)."""
+        n = self.substeps
+        h = dt / n
+        hh = 0.5 * h
+        v1, v2 = self.v1, self.v2
+        r0 = self.r_prev
+        dr = (r - r0) / n
+        tanh, copysign = math.tanh, math.copysign
+        ha1, hb1, c1, ha2, hb2, c2 = self._ha1, self._hb1, self.c1, self._ha2, self._hb2, self.c2
+        r2, inv_speed = self._r2, 1.0 / self.speed
+
+        def accel(a: float, b: float, rr: float) -> float:
+            e = a - rr
+            w = b * inv_speed
+            return r2 * (-e - copysign((ha1 * abs(tanh(hb1 * e))) ** c1, e)
+                         - w - copysign((ha2 * abs(tanh(hb2 * w))) ** c2, w))
+
+        for i in range(n):
+            ra = r0 + dr * i
+            rm = ra + 0.5 * dr
+            k1b = accel(v1, v2, ra)
+            k2a = v2 + hh * k1b
+            k2b = accel(v1 + hh * v2, k2a, rm)
+            k3a = v2 + hh * k2b
+            k3b = accel(v1 + hh * k2a, k3a, rm)
+            k4a = v2 + h * k3b
+            k4b = accel(v1 + h * k3a, k4a, ra + dr)
+            v1 += h / 6.0 * (v2 + 2.0 * (k2a + k3a) + k4a)
+            v2 += h / 6.0 * (k1b + 2.0 * (k2b + k3b) + k4b)
+        self.v1, self.v2, self.r_prev = v1, v2, r
+        return v2
+
 
 class Mtd(_Differentiator):
     """Eq.(65): x2' = -a R^2 ((x1 - r) + x2/R) - b R^2 ((x1 - r)^m + (x2/R)^m)."""
