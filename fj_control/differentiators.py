@@ -65,10 +65,10 @@ class DifferentiatorParams:
         for name in ('c1_numerator', 'c1_denominator', 'c2_numerator', 'c2_denominator'):
             value = getattr(self, name)
             if not _odd(value):
-                raise ParamsError(f'differentiator.{name} = {value}: must be a positive odd '
+                raise ParamsError(f'{name} = {value}: must be a positive odd '
                                   'integer (Eq.45: c = q/p with p, q positive odd)')
         if not _odd(self.mtd_m):
-            raise ParamsError(f'differentiator.mtd_m = {self.mtd_m}: must be a positive odd '
+            raise ParamsError(f'mtd_m = {self.mtd_m}: must be a positive odd '
                               'integer (Eq.65 needs an odd power)')
 
     @property

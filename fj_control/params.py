@@ -107,7 +107,7 @@ def check_field(cls: type, name: str, value: Any) -> Any:
                 raise ParamsError(f'{name} = {value!r}: must be >= {low}')
         if high is not None and not value <= high:
             raise ParamsError(f'{name} = {value!r}: must be <= {high}')
-    if kind is tuple:
+    if isinstance(kind, tuple):
         for v in value:
             if isinstance(v, float) and not math.isfinite(v):
                 raise ParamsError(f'{name} = {list(value)!r}: every entry must be finite')
@@ -117,26 +117,30 @@ def check_field(cls: type, name: str, value: Any) -> Any:
     return value
 
 
-def _field_kind(cls: type, f: dataclasses.Field) -> type:
+def _field_kind(cls: type, f: dataclasses.Field) -> type | tuple[type, type]:
     hints = typing.get_type_hints(cls)
     hint = hints[f.name]
-    origin = typing.get_origin(hint)
-    if origin is tuple or hint is tuple:
-        return tuple
+    if typing.get_origin(hint) is tuple:
+        return (tuple, typing.get_args(hint)[0])
     if hint in (float, int, bool, str):
         return hint
     raise TypeError(f'{cls.__name__}.{f.name}: unsupported parameter type {hint!r}')
 
 
-def _coerce(name: str, value: Any, kind: type) -> Any:
+def _coerce(name: str, value: Any, kind: type | tuple[type, type]) -> Any:
+    # Types as rclpy enforces them: an integer is not accepted for a double parameter (a
+    # params file that passes here must also start the node graph).
     if kind is bool:
         if isinstance(value, bool):
             return value
         raise ParamsError(f'{name} = {value!r}: must be a bool')
     if kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, int) and not isinstance(value, bool):
+            raise ParamsError(f'{name} = {value!r}: must be a floating-point number (write '
+                              f'{value}.0: ROS 2 rejects an integer for a double parameter)')
+        if not isinstance(value, float):
             raise ParamsError(f'{name} = {value!r}: must be a number')
-        return float(value)
+        return value
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ParamsError(f'{name} = {value!r}: must be an integer')
@@ -145,11 +149,17 @@ def _coerce(name: str, value: Any, kind: type) -> Any:
         if not isinstance(value, str):
             raise ParamsError(f'{name} = {value!r}: must be a string')
         return value
-    if isinstance(value, (list, tuple)):
-        if not all(isinstance(v, (int, float, str)) and not isinstance(v, bool) for v in value):
-            raise ParamsError(f'{name} = {value!r}: must be a list of numbers or strings')
-        return tuple(float(v) if isinstance(v, int) else v for v in value)
-    raise ParamsError(f'{name} = {value!r}: must be a list')
+    element = kind[1]
+    if not isinstance(value, (list, tuple)):
+        raise ParamsError(f'{name} = {value!r}: must be a list')
+    for v in value:
+        ok = (isinstance(v, float) if element is float
+              else isinstance(v, element) and not isinstance(v, bool))
+        if not ok:
+            what = ('floating-point numbers (e.g. 1.0, not 1)' if element is float
+                    else f'{element.__name__} values')
+            raise ParamsError(f'{name} = {list(value)!r}: must be a list of {what}')
+    return tuple(value)
 
 
 def build(cls: type, values: Mapping[str, Any], *, strict: bool = True) -> Any:

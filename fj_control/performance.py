@@ -53,15 +53,14 @@ class PerformanceParams:
     def __post_init__(self) -> None:
         if not self.final_bound < self.initial_bound:
             raise ParamsError(
-                f'performance.final_bound = {self.final_bound} must be smaller than '
-                f'performance.initial_bound = {self.initial_bound}')
+                f'final_bound = {self.final_bound}: must be smaller than '
+                f'initial_bound = {self.initial_bound}')
         if self.kind == 'eftpf' and self.initial_bound < 2.0 * self.final_bound:
             raise ParamsError(
-                f'performance.initial_bound = {self.initial_bound} must be >= 2 * '
-                f'performance.final_bound = {2.0 * self.final_bound} (Eq.(20): '
-                'rho0 >= 2 rho_inf)')
+                f'initial_bound = {self.initial_bound}: must be >= 2 final_bound = '
+                f'{2.0 * self.final_bound} (Eq.(20): rho0 >= 2 rho_inf)')
         if self.kind == 'phi' and self.kappa >= 1.0:
-            raise ParamsError(f'performance.kappa = {self.kappa} must be < 1 (Remark 7)')
+            raise ParamsError(f'kappa = {self.kappa}: must be < 1 (Remark 7)')
 
 
 class Eftpf:

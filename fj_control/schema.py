@@ -152,7 +152,11 @@ def check_files(files: Iterable[str | Path], overrides: Iterable[str] = ()) -> N
                     raise ParamsError(f'{path}: {key}: unknown parameter {name!r}')
                 if node != '**':
                     _, field, cls = allowed[name]
-                    check_field(cls, field, value)
+                    try:
+                        check_field(cls, field, value)
+                    except ParamsError as exc:
+                        prefix = name[:-len(field)]
+                        raise ParamsError(f'{path}: {key}: {prefix}{exc}') from exc
     for text in overrides:
         target, name, _ = parse_override(text)
         if target != '*' and target not in known:

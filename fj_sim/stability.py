@@ -40,6 +40,19 @@ def _linearisable(groups: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str
     out['plant']['motor_disturbance'] = _QUIET
     out['controller']['controller'] = dataclasses.replace(
         groups['controller']['controller'], torque_limit=1e12)
+    # The exact Jacobian of a differentiator at rest is that of its linear part: Sig is
+    # |v|^c with c > 1 near 0 (Sig'(0) = 0) and so is MTD's odd power. Dropping them gives
+    # the Jacobian exactly; differencing them would not (|v|^(5/3) is C^1, not C^2, at 0).
+    td = groups['controller']['differentiator']
+    if td.kind == 'smtd':
+        raise ValueError('SMTD (Eq.66) is not differentiable at its equilibrium: no '
+                         'linearisation exists')
+    if td.kind == 'istd' and min(td.c1, td.c2) <= 1.0:
+        raise ValueError(f'ISTD with c1 = {td.c1}, c2 = {td.c2}: the linearisation needs '
+                         'c > 1 (Sig has an infinite slope at 0 for c < 1)')
+    if td.kind == 'mtd' and td.mtd_m == 1:
+        raise ValueError('MTD with m = 1 is linear already; use mtd_b for its gain')
+    out['controller']['differentiator'] = dataclasses.replace(td, a1=0.0, a2=0.0, mtd_b=0.0)
     return out
 
 

@@ -364,7 +364,7 @@ def test_smtd_ramp_offset_is_zero():
                                   'c2_denominator', 'mtd_m'])
 @pytest.mark.parametrize('value', [2, 4, 6])
 def test_even_exponents_are_rejected(name, value):
-    with pytest.raises(ParamsError, match=rf'differentiator\.{name} = {value}: must be a '
+    with pytest.raises(ParamsError, match=rf'^{name} = {value}: must be a '
                                           'positive odd integer'):
         DifferentiatorParams(**{name: value})
 

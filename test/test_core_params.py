@@ -175,10 +175,6 @@ def test_bad_type_is_named(tmp_path, name, value, rule):
     assert f'{name} = {value!r}' in message and rule in message
 
 
-@pytest.mark.xfail(strict=True, reason='bug: schema.check_files reports a badly typed or '
-                   'out-of-range value with the bare field name and no file or entry '
-                   "(\"speed = 'fast': must be a number\"), though its docstring promises "
-                   'to name file, entry and parameter')
 def test_check_files_names_file_and_parameter_for_a_bad_value(tmp_path):
     f = write(tmp_path, 'a.yaml', """\
         controller:
@@ -217,11 +213,6 @@ def test_even_differentiator_exponent_is_rejected(name):
     assert f'differentiator.{name} = 4: must be a positive odd integer' in message
 
 
-@pytest.mark.xfail(strict=True, reason='bug: schema.build_node prefixes the group to a message '
-                   "that the dataclass's __post_init__ already prefixed, so relation errors "
-                   'name a parameter that does not exist: '
-                   '"controller: differentiator.differentiator.c1_numerator = 4" (also '
-                   '"performance.performance.initial_bound")')
 @pytest.mark.parametrize('override', ['controller.differentiator.c1_numerator:=4',
                                       'controller.performance.initial_bound:=0.03'])
 def test_relation_errors_name_the_parameter_once(override):
@@ -232,10 +223,6 @@ def test_relation_errors_name_the_parameter_once(override):
     assert 'performance.performance.' not in message
 
 
-@pytest.mark.xfail(strict=True, reason='bug: a YAML integer for a float parameter (k1: 2) '
-                   'passes check_files and the offline loader, but rclpy rejects it '
-                   "(InvalidParameterTypeException: 'k1' to '2' of type 'INTEGER', expecting "
-                   "type 'DOUBLE'), so a file validated offline can stop the node graph")
 def test_integer_for_a_float_parameter_is_rejected_as_rclpy_does(tmp_path):
     f = write(tmp_path, 'a.yaml', """\
         controller:

@@ -201,8 +201,8 @@ def test_final_bound_not_below_initial_is_rejected(kind, final):
 
 
 def test_eftpf_needs_rho0_at_least_twice_rho_inf():
-    with pytest.raises(ParamsError, match=r'initial_bound = 0\.03 must be >= 2 \* '
-                                          r'performance\.final_bound'):
+    with pytest.raises(ParamsError, match=r'^initial_bound = 0\.03: must be >= 2 '
+                                          r'final_bound'):
         PerformanceParams(kind='eftpf', initial_bound=0.03, final_bound=0.02)
     PerformanceParams(kind='eftpf', initial_bound=0.04, final_bound=0.02)  # the boundary
     # Only Eq.(20) carries the condition rho0 >= 2 rho_inf.

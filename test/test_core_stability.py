@@ -148,12 +148,6 @@ def test_jacobian_of_linear_differentiators_does_not_depend_on_the_step():
     assert max(radii) - min(radii) <= 1e-5
 
 
-@pytest.mark.xfail(strict=True, reason='bug: stability.closed_loop_jacobian differentiates '
-                   "the ISTD's Sig terms (|x|^(5/3): C^1, not C^2, at 0) with eps = 1e-7; in "
-                   'the loop the perturbation reaches the TDs amplified, so the result is not '
-                   'the Jacobian: for the default at rho = 0.02 analyse reports spectral '
-                   'radius 0.974 (slowest rate -26 1/s) instead of 0.986 (-14 1/s); it does '
-                   'not converge even at eps = 1e-10 (0.9856)')
 @pytest.mark.parametrize('rho', [1.0, 0.02])
 def test_default_jacobian_is_the_linearisation(rho):
     """Sig'(0) = 0, so the exact Jacobian of the ISTD is that of its linear part."""
