@@ -35,14 +35,14 @@ class RecorderParams:
                         'working directory', read_only=True)
     flush_interval: float = param(0.5, 'a chunk whose first message is older than this is '
                                   'compressed, written and fsynced: the most a SIGKILL or a '
-                                  'power cut loses, s', low=0.05, high=60.0)
+                                  'power cut loses, s', low=0.05, high=60.0, read_only=True)
     discovery_timeout: float = param(2.0, 'at start, wait this long for a publisher of each '
                                      'topic (to subscribe with the QoS it offers); topics '
                                      'still without one are subscribed with the contract QoS, '
-                                     's', low=0.0, high=60.0)
+                                     's', low=0.0, high=60.0, read_only=True)
     parameter_timeout: float = param(2.0, 'per node, give up the parameter query (ListParameters'
                                      ' and GetParameters services) after this long, s',
-                                     low=0.1, high=60.0)
+                                     low=0.1, high=60.0, read_only=True)
     queue_depth: int = param(1000, 'history depth of each subscription: how long the recorder '
                              'may stall (fsync, chunk compression) without loss is '
                              'queue_depth / message rate (1 s at 1 kHz)', low=10, high=100000,
