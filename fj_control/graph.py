@@ -23,14 +23,18 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from fj_control.params import (
+    build,
     check_field,
+    node_params,
     param,
     ParamsError,
     parse_override,
     read_params_file,
 )
-from fj_control.schema import declared_names
+from fj_control.schema import build_node, declared_names
 
 PACKAGE = 'fj_control'
 
@@ -50,6 +54,27 @@ class PlantShellParams:
 
 
 @dataclass(frozen=True)
+class ControllerShellParams:
+    """Parameters of the controller node that the offline simulator has no use for."""
+
+    warmup: float = param(0.5, 'free-running: all inputs must have been arriving for this '
+                          'long before the first step (processes still starting make the '
+                          'first periods irregular, and the start-up transient is the most '
+                          'sensitive part of the run), s', low=0.0, high=60.0)
+
+
+@dataclass(frozen=True)
+class TrajectoryShellParams:
+    """Parameters of the trajectory node that the offline simulator has no use for."""
+
+    start: str = param('command', 'free-running: when t = 0 is: command (hold y_d(0) until '
+                       'the first torque_command, so that the reference starts with the '
+                       'closed loop), subscriber (the first period with a reference '
+                       'subscriber) or now', choices=('command', 'subscriber', 'now'),
+                       read_only=True)
+
+
+@dataclass(frozen=True)
 class NodeSpec:
     """One node of the graph."""
 
@@ -63,8 +88,9 @@ class NodeSpec:
 NODES: tuple[NodeSpec, ...] = (
     NodeSpec('plant', 'plant', ('torque_command',), PlantShellParams),
     NodeSpec('estimator', 'estimator', ('joint_states',)),
-    NodeSpec('controller', 'controller', ('joint_states', 'reference', 'disturbance_estimate')),
-    NodeSpec('trajectory', 'trajectory', ('/clock',)),
+    NodeSpec('controller', 'controller', ('joint_states', 'reference', 'disturbance_estimate'),
+             ControllerShellParams),
+    NodeSpec('trajectory', 'trajectory', ('/clock', 'torque_command'), TrajectoryShellParams),
 )
 
 
@@ -84,16 +110,22 @@ def shell_groups(node: str) -> dict[str, tuple[str, type]]:
 
 @dataclass(frozen=True)
 class Override:
-    """One ``-p NAME:=VALUE`` for one node; ``text`` is VALUE as written (YAML)."""
+    """One parameter value set for one node (``NODE.NAME:=VALUE``, VALUE read as YAML)."""
 
     name: str
     value: Any
-    text: str
 
 
 @dataclass(frozen=True)
 class NodeLaunch:
-    """Everything needed to start one node: executable, namespace, params, remappings."""
+    """
+    Everything needed to start one node: executable, namespace, params, remappings.
+
+    The overrides travel in a params file of their own, given after the user's files and
+    keyed by the node's full name. Not as ``-p NAME:=VALUE``: rcl treats those as ``/**``
+    entries, which lose against a params file's entry for the node itself, so
+    ``-p controller.k1:=12`` would not change a ``k1`` that a file sets for ``controller``.
+    """
 
     spec: NodeSpec
     namespace: str
@@ -106,19 +138,35 @@ class NodeLaunch:
         """Node name."""
         return self.spec.name
 
+    @property
+    def full_name(self) -> str:
+        """Fully qualified node name, e.g. ``/joint1/controller``."""
+        return f'{self.namespace.rstrip("/")}/{self.spec.name}'
+
     def parameters(self) -> dict[str, Any]:
-        """Return the ``-p`` overrides as one mapping (a launch_ros ``parameters`` entry)."""
+        """Return the overrides as one mapping, later ones winning."""
         return {o.name: o.value for o in self.overrides}
 
-    def ros_arguments(self) -> list[str]:
-        """Command-line arguments after the executable, as ``ros2 run`` would pass them."""
+    def overrides_file_text(self) -> str | None:
+        """Return the params file holding the overrides (None if there are none)."""
+        if not self.overrides:
+            return None
+        doc = {self.full_name: {'ros__parameters': self.parameters()}}
+        return yaml.safe_dump(doc, default_flow_style=None, sort_keys=False)
+
+    def ros_arguments(self, overrides_file: str | Path | None = None) -> list[str]:
+        """
+        Command-line arguments after the executable, as ``ros2 run`` would pass them.
+
+        ``overrides_file`` is where the caller wrote :meth:`overrides_file_text`.
+        """
         args = ['--ros-args', '-r', f'__node:={self.spec.name}']
         if self.namespace != '/':
             args += ['-r', f'__ns:={self.namespace}']
         for path in self.params_files:
             args += ['--params-file', path]
-        for o in self.overrides:
-            args += ['-p', f'{o.name}:={o.text}']
+        if overrides_file is not None:
+            args += ['--params-file', str(overrides_file)]
         for src, dst in self.remappings:
             args += ['-r', f'{src}:={dst}']
         return args
@@ -128,14 +176,6 @@ def normalize_namespace(namespace: str) -> str:
     """``/`` for none, else ``/a/b`` (a leading slash added, trailing ones removed)."""
     ns = namespace.strip().strip('/')
     return '/' + ns if ns else '/'
-
-
-def _yaml_text(value: Any) -> str:
-    if isinstance(value, bool):
-        return 'true' if value else 'false'
-    if isinstance(value, float):
-        return repr(value)
-    return str(value)
 
 
 def graph(params_files: Iterable[str | Path], *, namespace: str = '/', lockstep: bool = False,
@@ -168,7 +208,7 @@ def graph(params_files: Iterable[str | Path], *, namespace: str = '/', lockstep:
     """
     files = tuple(str(Path(p)) for p in params_files)
     ns = normalize_namespace(namespace)
-    parsed = [(text, *parse_override(text)) for text in overrides]
+    parsed = [parse_override(text) for text in overrides]
     js_subscribers = sum('joint_states' in s.subscribes for s in nodes)
     out = []
     for s in nodes:
@@ -179,10 +219,10 @@ def graph(params_files: Iterable[str | Path], *, namespace: str = '/', lockstep:
                 implied['min_subscribers'] = max(1, js_subscribers)
                 if duration is not None:
                     implied['end_time'] = float(duration)
-        given = [Override(k, v, _yaml_text(v)) for k, v in implied.items()]
-        for text, target, name, value in parsed:
+        given = [Override(k, v) for k, v in implied.items()]
+        for target, name, value in parsed:
             if target in ('*', s.name):
-                given.append(Override(name, value, text.split(':=', 1)[1]))
+                given.append(Override(name, value))
         out.append(NodeLaunch(s, ns, files, tuple(given)))
     return out
 
@@ -199,19 +239,23 @@ def _allowed(node: str) -> dict[str, tuple[str, type | None]]:
 
 
 def check_params(files: Iterable[str | Path], overrides: Iterable[str] = (),
-                 nodes: Sequence[NodeSpec] = NODES) -> None:
+                 nodes: Sequence[NodeSpec] = NODES, namespace: str = '/') -> None:
     """
-    Reject unknown or badly typed parameters for the graph's nodes before anything starts.
+    Reject what would stop a node of the graph at start-up, before anything starts.
 
     :func:`fj_control.schema.check_files` extended by the node-shell parameters and
-    ``use_sim_time`` (rclpy ignores an unknown name silently: a typo would pass).
+    ``use_sim_time`` (rclpy ignores an unknown name silently: a typo would pass), then every
+    node's params dataclasses built from the merged values, as the node will build them (so
+    relations between parameters are checked too). rclpy's own type rule (a YAML ``2`` for
+    a double) is left to the node.
 
     Raises
     ------
     ParamsError
-        Naming the file or override, the entry and the parameter.
+        Naming the file or override, the entry or node, and the parameter.
 
     """
+    files, overrides = list(files), list(overrides)
     known = {s.name: _allowed(s.name) for s in nodes}
     every: dict[str, tuple[str, type | None]] = {}
     for names in known.values():
@@ -250,3 +294,36 @@ def check_params(files: Iterable[str | Path], overrides: Iterable[str] = (),
             check(f'override {text!r}', every, name, value, False)
         else:
             check(f'override {text!r}', known[target], name, value, True)
+    for s in nodes:
+        values = node_params(files, s.name, namespace, overrides)
+        build_node(s.name, values)
+        for prefix, cls in shell_groups(s.name).values():
+            p = f'{prefix}.' if prefix else ''
+            own = {f.name: values[p + f.name] for f in fields(cls) if p + f.name in values}
+            try:
+                build(cls, own)
+            except ParamsError as exc:
+                raise ParamsError(f'{s.name}: {p}{exc}') from exc
+
+
+def namespace_warnings(files: Iterable[str | Path], namespace: str,
+                       nodes: Sequence[NodeSpec] = NODES) -> list[str]:
+    """
+    Entries that rcl will not apply to the graph's nodes in ``namespace``.
+
+    rcl matches a params-file key ``controller`` (or ``/controller``) against the node
+    ``/controller`` only; in a namespace the node is ``/ns/controller``, which needs the key
+    ``/ns/controller`` (or ``ns/controller``) or ``/**/controller``.
+    """
+    ns = normalize_namespace(namespace)
+    if ns == '/':
+        return []
+    names = {s.name for s in nodes}
+    out = []
+    for path in files:
+        for key in read_params_file(path):
+            if key.lstrip('/') in names:
+                node = key.lstrip('/')
+                out.append(f'{path}: entry {key!r} does not apply to {ns}/{node} (rcl '
+                           f'matches it against /{node} only); use {ns}/{node} or /**/{node}')
+    return out

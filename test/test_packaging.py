@@ -151,7 +151,6 @@ def test_ament_index_finds_the_installed_prefix(workspace, monkeypatch):
     assert Path(get_package_prefix(PACKAGE)) == workspace.prefix
 
 
-@pytest.mark.xfail(strict=False, reason='nodes not written yet')
 def test_installed_plant_starts_like_ros2_run(workspace, monkeypatch):
     # What `ros2 run fj_control plant --help` does after `source install/setup.sh`: find the
     # package prefix in the ament index, then execute <prefix>/lib/fj_control/plant.

@@ -1,0 +1,252 @@
+"""
+Start the node graph (plant, estimator, controller, trajectory) as separate processes.
+
+Each node runs as ``ros2 run fj_control NODE --ros-args --params-file ...`` would: the
+installed executable (``<prefix>/lib/fj_control/NODE`` from the ament index, else the one
+next to this Python, in a development venv), under its own name, in ``--namespace``, with
+the params files in order (rcl's rules: ``/**`` applies everywhere, ``controller`` only to
+``/controller``; in a namespace use ``/ns/controller`` or ``/**/controller`` keys, and
+fj-run warns about entries that will not apply). ``-p NODE.PARAM:=VALUE`` overrides go in
+a params file of their own, after the others and keyed by the node's full name, so they
+win over the files' entries for the node. Output is streamed with a ``[node]`` prefix. The
+run ends on Ctrl-C or SIGTERM, after ``--duration`` seconds, or when a node exits; every
+node still running then gets SIGINT, and SIGTERM, then SIGKILL, if it does not stop within
+the grace period. The exit status is 0 only if every node exited with 0.
+
+With ``--lockstep`` the nodes run on the plant's simulated clock (``use_sim_time``); there
+``--duration`` is simulated time: the plant finishes after the step at that time, which
+makes a run of given length reproducible bit for bit.
+
+Every node gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the caller's ROS_DOMAIN_ID (as
+set by scripts/env.sh), or one derived from this process's id.
+
+Examples::
+
+    fj-run config/default.yaml --duration 10
+    fj-run config/default.yaml config/method_m2.yaml --lockstep --duration 5
+    fj-run config/default.yaml -p controller.k1:=12.0 -p '*.step_timeout:=5.0'
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+import os
+from pathlib import Path
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+from fj_control.graph import check_params, graph, namespace_warnings, NodeLaunch, NodeSpec
+from fj_control.params import ParamsError
+
+#: Seconds a node gets to stop after SIGINT, then after SIGTERM, before SIGKILL.
+DEFAULT_GRACE_S = 5.0
+TERM_GRACE_S = 2.0
+
+
+def find_executable(spec: NodeSpec) -> Path:
+    """
+    Locate a node's executable the way ``ros2 run`` does, with a development fallback.
+
+    Raises
+    ------
+    FileNotFoundError
+        If neither the ament index nor this Python's bin directory has it.
+
+    """
+    try:
+        from ament_index_python.packages import get_package_prefix
+        prefix = Path(get_package_prefix(spec.package))
+    except (ImportError, LookupError, OSError, ValueError):
+        prefix = None
+    if prefix is not None:
+        exe = prefix / 'lib' / spec.package / spec.executable
+        if exe.is_file() and os.access(exe, os.X_OK):
+            return exe
+    # The venv's bin directory: not resolved, the venv's python is a symlink out of it.
+    exe = Path(sys.executable).parent / spec.executable
+    if exe.is_file() and os.access(exe, os.X_OK):
+        return exe
+    found = shutil.which(spec.executable)
+    if found:
+        return Path(found)
+    raise FileNotFoundError(f'executable {spec.executable!r} of package {spec.package} not '
+                            'found (not in the ament index, nor next to this Python); '
+                            'is the package built and sourced, or installed in the venv?')
+
+
+def child_environment(base: dict[str, str] | None = None) -> dict[str, str]:
+    """Environment of every node: localhost discovery, a domain id, unbuffered output."""
+    env = dict(os.environ if base is None else base)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    if not env.get('ROS_DOMAIN_ID'):
+        env['ROS_DOMAIN_ID'] = str(os.getpid() % 100 + 1)
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+class Runner:
+    """The processes of one run: start, stream, stop."""
+
+    def __init__(self, launches: Sequence[NodeLaunch], env: dict[str, str],
+                 grace: float = DEFAULT_GRACE_S, out=None):
+        self.launches = list(launches)
+        self.env = env
+        self.grace = grace
+        self.out = out or sys.stdout
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.threads: list[threading.Thread] = []
+        self._lock = threading.Lock()
+        self.stop_requested = threading.Event()
+        self.stopping = False
+        self.tmpdir: tempfile.TemporaryDirectory | None = None
+
+    def say(self, name: str, line: str) -> None:
+        """Write one prefixed line."""
+        with self._lock:
+            self.out.write(f'[{name}] {line}\n')
+            self.out.flush()
+
+    def _pump(self, name: str, stream) -> None:
+        for raw in iter(stream.readline, b''):
+            self.say(name, raw.decode(errors='replace').rstrip('\n'))
+        stream.close()
+
+    def start(self) -> None:
+        """Start every node (in graph order)."""
+        self.tmpdir = tempfile.TemporaryDirectory(prefix='fj-run-')
+        for launch in self.launches:
+            text = launch.overrides_file_text()
+            path = None
+            if text is not None:
+                path = Path(self.tmpdir.name) / f'{launch.name}.yaml'
+                path.write_text(text)
+                values = ', '.join(f'{k}={v!r}' for k, v in launch.parameters().items())
+                self.say('fj-run', f'{launch.name}: {values} (in {path})')
+            cmd = [str(find_executable(launch.spec)), *launch.ros_arguments(path)]
+            self.say('fj-run', 'starting ' + ' '.join(cmd))
+            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                    stderr=subprocess.STDOUT, env=self.env,
+                                    start_new_session=True)
+            self.procs[launch.name] = proc
+            t = threading.Thread(target=self._pump, args=(launch.name, proc.stdout),
+                                 daemon=True)
+            t.start()
+            self.threads.append(t)
+
+    def wait(self, duration: float | None) -> str:
+        """Wait until a stop request, the duration, or a node exiting; return why."""
+        start = time.monotonic()
+        while True:
+            if self.stop_requested.wait(0.05):
+                return 'stop requested'
+            for name, proc in self.procs.items():
+                if proc.poll() is not None:
+                    return f'{name} exited with {proc.returncode}'
+            if duration is not None and time.monotonic() - start >= duration:
+                return f'duration {duration:g} s elapsed'
+
+    def stop(self) -> None:
+        """SIGINT every running node; SIGTERM, then SIGKILL, the ones that do not stop."""
+        self.stopping = True
+        for sig, grace in ((signal.SIGINT, self.grace), (signal.SIGTERM, TERM_GRACE_S),
+                           (signal.SIGKILL, TERM_GRACE_S)):
+            running = [(n, p) for n, p in self.procs.items() if p.poll() is None]
+            if not running:
+                break
+            if sig != signal.SIGINT:
+                self.say('fj-run', f'{", ".join(n for n, _ in running)} still running: '
+                         f'sending {sig.name}')
+            for _, proc in running:
+                try:
+                    proc.send_signal(sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + grace
+            for _, proc in running:
+                try:
+                    proc.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+        for t in self.threads:
+            t.join(1.0)
+        if self.tmpdir is not None:
+            self.tmpdir.cleanup()
+            self.tmpdir = None
+
+    def exit_code(self) -> int:
+        """0 if every node exited with 0, else 1 (and a line per failed node)."""
+        code = 0
+        for name, proc in self.procs.items():
+            rc = proc.poll()
+            if rc != 0:
+                code = 1
+                what = (f'killed by {signal.Signals(-rc).name}' if rc is not None and rc < 0
+                        else f'exit status {rc}')
+                self.say('fj-run', f'{name} failed: {what}')
+        return code
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    """Command line of fj-run."""
+    p = argparse.ArgumentParser(prog='fj-run', description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('params', nargs='+', help='ROS 2 params files, in order (later ones win)')
+    p.add_argument('--namespace', default='/', help='namespace of every node (default: none)')
+    p.add_argument('--duration', type=float, default=None,
+                   help='stop after this many seconds (lockstep: simulated seconds)')
+    p.add_argument('--lockstep', action='store_true',
+                   help="lockstep simulation on the plant's clock (use_sim_time)")
+    p.add_argument('-p', '--param', action='append', default=[], metavar='NODE.PARAM:=VALUE',
+                   help='override one parameter of one node (NODE * for all); repeatable')
+    p.add_argument('--grace', type=float, default=DEFAULT_GRACE_S,
+                   help=f'seconds a node gets to stop after SIGINT (default {DEFAULT_GRACE_S})')
+    args = p.parse_args(argv)
+    if args.duration is not None and not args.duration > 0:
+        p.error('--duration must be > 0')
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``fj-run``; returns the exit status."""
+    args = parse_args(argv)
+    try:
+        check_params(args.params, args.param, namespace=args.namespace)
+        launches = graph(args.params, namespace=args.namespace, lockstep=args.lockstep,
+                         duration=args.duration if args.lockstep else None,
+                         overrides=args.param)
+        for launch in launches:
+            find_executable(launch.spec)
+    except (ParamsError, FileNotFoundError) as exc:
+        print(f'fj-run: {exc}', file=sys.stderr)
+        return 2
+    env = child_environment()
+    runner = Runner(launches, env, grace=args.grace)
+    for warning in namespace_warnings(args.params, args.namespace):
+        runner.say('fj-run', f'WARNING: {warning}')
+
+    def on_signal(signum, frame):
+        runner.stop_requested.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        runner.say('fj-run', f'ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, '
+                   f'{"lockstep" if args.lockstep else "free-running"}, namespace '
+                   f'{launches[0].namespace}')
+        runner.start()
+        why = runner.wait(None if args.lockstep else args.duration)
+        runner.say('fj-run', f'{why}: stopping')
+    finally:
+        runner.stop()
+        for s, handler in old.items():
+            signal.signal(s, handler)
+    return runner.exit_code()
+
+
+if __name__ == '__main__':
+    sys.exit(main())

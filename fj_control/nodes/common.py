@@ -1,0 +1,502 @@
+"""
+What every node shell shares: parameters from the schema, message parsing, ``main``.
+
+- :class:`SchemaParameters` declares a node's parameters from
+  :func:`fj_control.schema.node_groups` (and the node-shell groups of
+  :mod:`fj_control.graph`), one ROS parameter per dataclass field with a descriptor built from
+  the field's metadata, builds the params dataclasses once at start-up (a bad value ends the
+  node with one log line naming parameter, value and rule) and validates every later change
+  by rebuilding the dataclasses: a change they reject is refused with their message as the
+  reason; an accepted one is handed to the node.
+- :class:`JointStateParser` picks named joints out of ``sensor_msgs/JointState`` messages
+  (any order, extra joints ignored) and rejects malformed ones with a counted, throttled
+  warning; a node never dies on a message.
+- :func:`publisher` and :func:`subscription` create the contract's endpoints (QoS from
+  :mod:`fj_control.topics`, no per-endpoint event handlers: see there); :class:`Throttled`
+  rate-limits a log call before rclpy's costly logger runs.
+- :func:`main` is Jazzy's node ``main``, with signal handling that cannot hang a 1 kHz node.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, fields
+import faulthandler
+import math
+import signal
+import sys
+import time
+import typing
+from typing import Any
+
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
+import rclpy
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.exceptions import (
+    InvalidParameterTypeException,
+    InvalidParameterValueException,
+    ParameterUninitializedException,
+)
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rclpy.utilities import remove_ros_args
+
+from fj_control import graph, schema
+from fj_control.params import build, ParamsError
+from fj_control.topics import TOPICS
+
+#: Seconds between two warnings about rejected messages on one topic.
+WARN_PERIOD_S = 2.0
+#: Longest wait of one spin: how soon a node with nothing to do sees a signal.
+SPIN_TIMEOUT_S = 0.1
+#: A shutdown that takes longer dumps the Python stacks and exits (code 1).
+SHUTDOWN_TIMEOUT_S = 4.0
+
+
+class Throttled:
+    """
+    A log call made at most once every ``period`` s, checked before rclpy's logger runs.
+
+    rclpy's logger inspects the caller's frame on every call, throttled or not (about
+    1.5 ms here, 20 ms the first time in a process): at 1 kHz that would be the whole
+    budget, so the throttle has to come first.
+    """
+
+    def __init__(self, logger: Any, period: float = WARN_PERIOD_S):
+        self.logger = logger
+        self.period = period
+        self._last = -math.inf
+
+    def __call__(self, level: str, message: str) -> bool:
+        """Log ``message`` at ``level`` (``warning``, ``error``) unless logged recently."""
+        now = time.monotonic()
+        if now - self._last < self.period:
+            return False
+        self._last = now
+        getattr(self.logger, level)(message)
+        return True
+
+
+class StartupError(Exception):
+    """The node cannot start (bad parameter, bad combination); the message says why."""
+
+
+def qos(topic: str, depth: int | None = None) -> QoSProfile:
+    """QoS of a topic of the contract (:data:`fj_control.topics.TOPICS`); ``depth`` overrides."""
+    row = next(t for t in TOPICS if t.name == topic)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth or row.depth,
+                      reliability=ReliabilityPolicy.RELIABLE if row.reliable
+                      else ReliabilityPolicy.BEST_EFFORT)
+
+
+def publisher(node: Node, msg_type: Any, topic: str) -> Any:
+    """
+    Create a publisher of a contract topic, with its QoS and without QoS event handlers.
+
+    rclpy gives every endpoint two default event handlers, each one more entity that the
+    single-threaded executor polls on every wake-up: without them a 1 kHz node costs about a
+    third less CPU (290 instead of 440 us per wake-up for the controller's endpoints here).
+    The subscriptions keep the incompatible-QoS warning (:func:`subscription`).
+    """
+    return node.create_publisher(msg_type, topic, qos(topic),
+                                 event_callbacks=PublisherEventCallbacks(
+                                     use_default_callbacks=False))
+
+
+def subscription(node: Node, msg_type: Any, topic: str, callback: Callable[[Any], None],
+                 depth: int | None = None) -> Any:
+    """
+    Create a subscription of a contract topic; it warns of a publisher of incompatible QoS.
+
+    ``depth`` 1 is for a free-running consumer of the latest value only: a busy node then
+    skips stale messages instead of working through a backlog (each one a period of delay).
+    """
+    logger = node.get_logger()
+
+    def incompatible(event: Any) -> None:
+        logger.warning(f'{topic}: a publisher offers incompatible QoS '
+                       f'({event.last_policy_kind}); no messages will be received from it')
+
+    return node.create_subscription(msg_type, topic, callback, qos(topic, depth),
+                                    event_callbacks=SubscriptionEventCallbacks(
+                                        incompatible_qos=incompatible,
+                                        use_default_callbacks=False))
+
+
+def stamp_ns(stamp: Any) -> int:
+    """Integer nanoseconds of a ``builtin_interfaces/Time``."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def set_stamp(header: Any, ns: int) -> None:
+    """Set ``header.stamp`` from integer nanoseconds."""
+    header.stamp.sec, header.stamp.nanosec = divmod(ns, 1_000_000_000)
+
+
+# --- parameters ---------------------------------------------------------------------------
+
+_MAX = sys.float_info.max
+_IMAX = 2**63 - 1
+
+
+def _kind(cls: type, name: str) -> Any:
+    return typing.get_type_hints(cls)[name]
+
+
+def descriptor(cls: type, f: Any) -> ParameterDescriptor:
+    """ROS parameter descriptor of a params dataclass field from its metadata."""
+    meta = f.metadata
+    text = meta.get('description', '')
+    d = ParameterDescriptor(description=text, read_only=bool(meta.get('read_only')))
+    low, high = meta.get('low'), meta.get('high')
+    hint = _kind(cls, f.name)
+    notes = []
+    if hint is float and (low is not None or high is not None):
+        # rclpy ranges are inclusive; an open lower bound is left to the dataclass.
+        d.floating_point_range = [FloatingPointRange(
+            from_value=float(low) if low is not None else -_MAX,
+            to_value=float(high) if high is not None else _MAX, step=0.0)]
+        if meta.get('open_low'):
+            notes.append(f'> {low}')
+    elif hint is int and (low is not None or high is not None):
+        d.integer_range = [IntegerRange(from_value=int(low) if low is not None else -_IMAX,
+                                        to_value=int(high) if high is not None else _IMAX,
+                                        step=1)]
+    if meta.get('choices'):
+        notes.append('one of: ' + ', '.join(meta['choices']))
+    if notes:
+        d.additional_constraints = '; '.join(notes)
+    return d
+
+
+def _declaration(cls: type, f: Any) -> tuple[Any, ParameterDescriptor]:
+    """(default or type, descriptor) for ``declare_parameter``."""
+    d = descriptor(cls, f)
+    default = f.default_factory() if callable(f.default_factory) else f.default
+    if isinstance(default, tuple):
+        strings = any(isinstance(v, str) for v in default)
+        if not default:
+            # rclpy infers no type from an empty list: declare the type, value unset.
+            return (Parameter.Type.STRING_ARRAY if strings else Parameter.Type.DOUBLE_ARRAY), d
+        return ([str(v) for v in default] if strings else [float(v) for v in default]), d
+    return default, d
+
+
+def _plain(value: Any) -> Any:
+    """Parameter value as the dataclasses take it (arrays as lists)."""
+    if isinstance(value, (list, tuple)) or type(value).__name__ == 'array':
+        return list(value)
+    return value
+
+
+class SchemaParameters:
+    """
+    A node's parameters, declared from the schema, and the params dataclasses built from them.
+
+    Parameters
+    ----------
+    node
+        The node declaring them.
+    name
+        Schema name of the node (``plant``, ``estimator``, ``controller``, ``trajectory``).
+    on_change
+        ``on_change(changed, old, new)`` after an accepted change: ``changed`` is the set of
+        group names whose dataclass differs, ``old`` and ``new`` map group -> dataclass.
+
+    Raises
+    ------
+    StartupError
+        If a value given at start-up is of the wrong type, out of range, or rejected by the
+        dataclass (the message names parameter, value and rule).
+
+    """
+
+    def __init__(self, node: Node, name: str,
+                 on_change: Callable[[set[str], dict[str, Any], dict[str, Any]], None]
+                 | None = None):
+        self.node = node
+        self.name = name
+        self.on_change = on_change
+        self.schema_groups = schema.node_groups(name)
+        self.shell_groups = graph.shell_groups(name)
+        self.table: dict[str, tuple[str, str, type]] = {}
+        for group, (prefix, cls) in {**self.schema_groups, **self.shell_groups}.items():
+            for f in fields(cls):
+                self.table[f'{prefix}.{f.name}' if prefix else f.name] = (group, f.name, cls)
+        for pname, (_, _, cls) in self.table.items():
+            f = next(x for x in fields(cls) if x.name == self.table[pname][1])
+            value, desc = _declaration(cls, f)
+            try:
+                node.declare_parameter(pname, value, desc)
+            except InvalidParameterTypeException as exc:
+                raise StartupError(f'{name}: parameter {pname}: {exc.args[0]} (a double '
+                                   'needs a decimal point: write 2.0, not 2)') from None
+            except InvalidParameterValueException as exc:
+                raise StartupError(f'{name}: parameter {pname}: {exc.args[0]}') from None
+        try:
+            self.groups = self.build(self.values())
+        except ParamsError as exc:
+            raise StartupError(str(exc)) from None
+        node.add_on_set_parameters_callback(self._validate)
+        node.add_post_set_parameters_callback(self._apply)
+
+    def values(self) -> dict[str, Any]:
+        """Return ``name -> value`` of every declared parameter (unset ones left out)."""
+        out = {}
+        for pname in self.table:
+            try:
+                value = self.node.get_parameter(pname).value
+            except ParameterUninitializedException:
+                continue
+            if value is not None:
+                out[pname] = _plain(value)
+        return out
+
+    def build(self, values: Mapping[str, Any]) -> dict[str, Any]:
+        """Build every group's dataclass from flat values; raises ParamsError."""
+        groups = schema.build_node(self.name, values)
+        for group, (prefix, cls) in self.shell_groups.items():
+            p = f'{prefix}.' if prefix else ''
+            own = {f.name: values[p + f.name] for f in fields(cls) if p + f.name in values}
+            try:
+                groups[group] = build(cls, own)
+            except ParamsError as exc:
+                raise ParamsError(f'{self.name}: {p}{exc}') from exc
+        return groups
+
+    def _validate(self, params: Sequence[Parameter]) -> SetParametersResult:
+        ours = [p for p in params if p.name in self.table]
+        if not ours:
+            return SetParametersResult(successful=True)
+        values = self.values()
+        for p in ours:
+            if p.type_ == Parameter.Type.NOT_SET:
+                values.pop(p.name, None)
+            else:
+                values[p.name] = _plain(p.value)
+        try:
+            self.build(values)
+        except ParamsError as exc:
+            self.node.get_logger().warning(f'parameter change rejected: {exc}')
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _apply(self, params: Sequence[Parameter]) -> None:
+        if not any(p.name in self.table for p in params):
+            return
+        old = self.groups
+        new = self.build(self.values())
+        changed = {g for g in new if new[g] != old.get(g)}
+        self.groups = new
+        if changed:
+            names = ', '.join(f'{p.name}={_plain(p.value)!r}' for p in params
+                              if p.name in self.table)
+            self.node.get_logger().info(f'parameters changed: {names}')
+            if self.on_change is not None:
+                self.on_change(changed, old, new)
+
+    def help_lines(self) -> list[str]:
+        """One line per parameter: name, default, description."""
+        return help_lines(self.name)
+
+
+def help_lines(name: str) -> list[str]:
+    """Parameter list of a node for ``--help``: ``name (default): description``."""
+    lines = []
+    groups = {**schema.node_groups(name), **graph.shell_groups(name)}
+    for prefix, cls in groups.values():
+        for f in fields(cls):
+            default = f.default_factory() if callable(f.default_factory) else f.default
+            if isinstance(default, tuple):
+                default = list(default)
+            ro = ', read-only' if f.metadata.get('read_only') else ''
+            pname = f'{prefix}.{f.name}' if prefix else f.name
+            lines.append(f'  {pname} ({default!r}{ro}): {f.metadata.get("description", "")}')
+    return lines
+
+
+# --- message parsing ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class JointSample:
+    """Named joints of one JointState message, in the order asked for."""
+
+    stamp_ns: int
+    position: tuple[float, ...]
+    velocity: tuple[float, ...]
+    effort: tuple[float, ...]
+
+
+class JointStateParser:
+    """
+    Pick the joints ``names`` out of JointState messages; reject malformed ones.
+
+    Extra joints and any order are fine. A message is rejected (``None``, counted in
+    ``rejected`` and ``reasons``, a warning at most every :data:`WARN_PERIOD_S`) when a
+    joint is missing or named twice, a non-empty array's length differs from ``name``'s, a
+    ``required`` array is empty, or a value used is not finite.
+    """
+
+    def __init__(self, node: Node, topic: str, names: Sequence[str],
+                 required: Sequence[str] = ('position', 'velocity', 'effort')):
+        self.node = node
+        self.topic = topic
+        self.names = tuple(names)
+        self.required = tuple(required)
+        self.rejected = 0
+        self.reasons: Counter[str] = Counter()
+        self._warn = Throttled(node.get_logger())
+
+    def __call__(self, msg: Any) -> JointSample | None:
+        """Return the sample, or None (and warn) if the message is unusable."""
+        problem = self._problem(msg)
+        if problem is None:
+            try:
+                return self._sample(msg)
+            except (TypeError, ValueError, IndexError) as exc:  # defensive: odd message
+                problem = f'unreadable message ({exc})'
+        self.rejected += 1
+        self.reasons[problem.split(':', 1)[0]] += 1
+        self._warn('warning', f'{self.topic}: message rejected: {problem} ({self.rejected} '
+                   'rejected so far)')
+        return None
+
+    def _problem(self, msg: Any) -> str | None:
+        names = list(msg.name)
+        n = len(names)
+        for field_name in ('position', 'velocity', 'effort'):
+            length = len(getattr(msg, field_name))
+            if field_name in self.required and length == 0:
+                return f'empty {field_name}: {field_name} is required'
+            if length not in (0, n):
+                return (f'wrong array length: {field_name} has {length} entries for {n} '
+                        'joint names')
+        for joint in self.names:
+            count = names.count(joint)
+            if count == 0:
+                return f'missing joint: {joint!r} not in {names}'
+            if count > 1:
+                return f'duplicate joint: {joint!r} named {count} times'
+        for field_name in self.required:
+            values = getattr(msg, field_name)
+            for joint in self.names:
+                v = values[names.index(joint)]
+                if not math.isfinite(v):
+                    return f'non-finite value: {field_name} of {joint!r} is {v}'
+        return None
+
+    def _sample(self, msg: Any) -> JointSample:
+        names = list(msg.name)
+        index = [names.index(j) for j in self.names]
+
+        def pick(field_name: str) -> tuple[float, ...]:
+            values = getattr(msg, field_name)
+            if field_name not in self.required and len(values) == 0:
+                return ()
+            return tuple(float(values[i]) for i in index)
+
+        return JointSample(stamp_ns(msg.header.stamp), pick('position'), pick('velocity'),
+                           pick('effort'))
+
+
+def finite_float(value: Any) -> float | None:
+    """``float(value)`` if it is a finite number, else None."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+# --- main ---------------------------------------------------------------------------------
+
+def _cli(node_cls: type, argv: Sequence[str]) -> None:
+    """Handle the non-ROS command line (``--help``); ROS arguments go to rclpy."""
+    name = getattr(node_cls, 'NODE_NAME', node_cls.__name__)
+    doc = (node_cls.__doc__ or '').strip()
+    parser = argparse.ArgumentParser(
+        prog=name, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=doc.splitlines()[0] if doc else None,
+        epilog='ROS arguments: --ros-args [--params-file FILE] [-p NAME:=VALUE] '
+               '[-r FROM:=TO] [-r __ns:=/NS]\n\nparameters:\n' + '\n'.join(help_lines(name)))
+    parser.parse_args(remove_ros_args(list(argv))[1:])
+
+
+class _Stop:
+    """Set by SIGINT and SIGTERM; the spin loop checks it (nothing is raised mid-call)."""
+
+    signal: int | None = None
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        self.signal = signum
+
+
+def main(node_cls: type, args: Sequence[str] | None = None) -> int:
+    """
+    Run one node until Ctrl-C, SIGTERM or shutdown, the Jazzy way; return the exit code.
+
+    As Jazzy's ``main``: ``rclpy.init(args=args)``, the node, spin inside
+    ``try/except (KeyboardInterrupt, ExternalShutdownException)``, ``finally`` destroy the
+    node and ``rclpy.try_shutdown()``. One difference: rclpy's own signal handlers are off
+    (``SignalHandlerOptions.NO``); SIGINT and SIGTERM set a flag that the spin loop
+    (``spin_once`` with a timeout) checks, so the context is shut down here, after
+    spinning, never by rclpy's signal thread while a callback publishes. That race made a
+    1 kHz node hang on Ctrl-C every few runs here (the estimator stuck on a futex, SIGTERM
+    ignored too) or die with 'publisher's context is invalid'; a KeyboardInterrupt raised
+    at an arbitrary point of rclpy's executor is no better (it left a node unable to
+    destroy its handles, or surfaced as a pybind11 RuntimeError).
+
+    A node with a ``done`` future (the lockstep plant with ``end_time``) ends when it
+    completes. :class:`StartupError` is logged as one fatal line and gives exit code 1.
+    ``node.report()``, if the node has one, returns a summary that is logged at the end.
+    """
+    argv = list(sys.argv if args is None else args)
+    _cli(node_cls, argv)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop = _Stop()
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    node = None
+    code = 0
+    try:
+        node = node_cls()
+        done = getattr(node, 'done', None)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while (stop.signal is None and rclpy.ok()
+               and not (done is not None and done.done())):
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+    except StartupError as exc:
+        rclpy.logging.get_logger(getattr(node_cls, 'NODE_NAME', 'node')).fatal(str(exc))
+        code = 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        faulthandler.dump_traceback_later(SHUTDOWN_TIMEOUT_S, exit=True)
+        summary = None
+        if node is not None:
+            report = getattr(node, 'report', None)
+            summary = report() if report is not None else None
+            name = node.get_logger().name
+            node.destroy_node()
+        if summary:
+            rclpy.logging.get_logger(name).info(summary)
+        rclpy.try_shutdown()
+        faulthandler.cancel_dump_traceback_later()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return code
+
+
+__all__ = ['JointSample', 'JointStateParser', 'SchemaParameters',
+           'StartupError', 'descriptor', 'finite_float', 'main', 'publisher', 'qos',
+           'set_stamp', 'stamp_ns', 'subscription']

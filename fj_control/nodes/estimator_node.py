@@ -1,0 +1,108 @@
+"""
+Estimator node: the unknown state estimator of Eq.(5), (14) on every joint state.
+
+Subscribes ``joint_states`` and publishes ``disturbance_estimate`` (names [link_joint,
+motor_joint], effort [delta1_hat, delta2_hat], stamp = the joint state's stamp). The filters
+advance over the stamp difference (exactly dt_ns in lockstep, where it reproduces the
+offline simulator); the first message starts them. A repeated stamp is answered again with
+the estimate already computed for it (a lockstep step published twice); a stamp going
+backwards is ignored with a warning. Works the same free-running and in lockstep.
+"""
+
+from __future__ import annotations
+
+import time
+
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from fj_control.nodes.common import (
+    JointStateParser,
+    publisher,
+    SchemaParameters,
+    set_stamp,
+    subscription,
+    Throttled,
+)
+from fj_control.nodes.common import main as node_main
+from fj_control.schema import make_component
+from fj_sim.offline import period_ns
+
+
+class EstimatorNode(Node):
+    """Unknown state estimator (Eq.(5), (14)) of the lumped disturbances delta1, delta2."""
+
+    NODE_NAME = 'estimator'
+
+    def __init__(self):
+        super().__init__(self.NODE_NAME)
+        self.params = SchemaParameters(self, self.NODE_NAME, self._on_change)
+        g = self.params.groups
+        loop = g['loop']
+        self.estimator = make_component('estimator', g)
+        self.dt_ns = period_ns(loop.rate_hz)
+        self.names = [loop.link_joint, loop.motor_joint]
+        self.parse = JointStateParser(self, 'joint_states', self.names)
+        self.pub = publisher(self, JointState, 'disturbance_estimate')
+        self.sub = subscription(self, JointState, 'joint_states', self._on_joint_state)
+        self._last_ns: int | None = None
+        self._last_msg: JointState | None = None
+        self.updates = 0
+        self._first_update: float | None = None
+        self.repeated = 0
+        self.backwards = 0
+        self._warn = Throttled(self.get_logger())
+        self.get_logger().info(f'estimating for joints {self.names} (k = '
+                               f'{g["estimator"].filter_constant:g} s)')
+
+    def _on_change(self, changed: set[str], old: dict, new: dict) -> None:
+        # nominal.*: Eq.(14) uses the new model from the next sample, filters kept.
+        # estimator.*: a new k changes the filters themselves: they restart on the next
+        # sample (from the measurement, or zero), as at start-up.
+        if 'estimator' in changed:
+            self.estimator = make_component('estimator', new)
+            self.get_logger().info('estimator parameters changed: filters restart')
+        elif 'nominal' in changed:
+            self.estimator.model = new['nominal']
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        sample = self.parse(msg)
+        if sample is None:
+            return
+        ns = sample.stamp_ns
+        last = self._last_ns
+        if last is not None and ns == last:
+            self.repeated += 1
+            self.pub.publish(self._last_msg)
+            return
+        if last is not None and ns < last:
+            self.backwards += 1
+            self._warn('warning', f'joint_states stamp went backwards ({ns} ns after {last} '
+                       f'ns): ignored ({self.backwards} so far)')
+            return
+        # The first sample only starts the filters; dt is then unused.
+        dt = (ns - last) * 1e-9 if last is not None else self.dt_ns * 1e-9
+        (q, th), (qd, thd), effort = sample.position, sample.velocity, sample.effort
+        d1, d2 = self.estimator.update(q, qd, th, thd, effort[1], dt)
+        out = JointState()
+        set_stamp(out.header, ns)
+        out.name = self.names
+        out.effort = [d1, d2]
+        self.pub.publish(out)
+        self._last_ns, self._last_msg = ns, out
+        self.updates += 1
+        if self._first_update is None:
+            self._first_update = time.monotonic()
+
+    def report(self) -> str:
+        """Summarise the number and rate of updates and of ignored messages."""
+        wall = time.monotonic() - self._first_update if self._first_update else 0.0
+        rate = (self.updates - 1) / wall if wall > 0 else 0.0
+        return (
+            f'{self.updates} updates ({rate:.1f} Hz); repeated stamps {self.repeated}, '
+            f'stamps backwards {self.backwards}, rejected joint_states {self.parse.rejected}')
+
+
+def main(args=None) -> int:
+    """Entry point of the ``estimator`` executable."""
+    return node_main(EstimatorNode, args)

@@ -1,0 +1,180 @@
+"""
+Helpers for the multi-process node tests: start node processes, watch topics, call services.
+
+Every DDS participant is confined by test/conftest.py (localhost, the session's domain id);
+the processes started here get the same environment (``ros_env``). rclpy in the test process
+lives in its own context, spun by one executor thread; all waits here are plain timeouts.
+"""
+
+from collections import defaultdict
+import math
+import signal
+import subprocess
+import threading
+import time
+
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.srv import GetParameters, SetParameters
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from fj_control.cli.run import find_executable
+from fj_control.graph import spec
+from fj_control.nodes.common import stamp_ns
+
+#: Reader depth of the test's subscriptions: the DDS threads fill it, so a busy test process
+#: loses nothing.
+DEEP = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100000,
+                  reliability=ReliabilityPolicy.RELIABLE)
+
+
+def wait_until(predicate, timeout, interval=0.01):
+    """Poll ``predicate`` until it is true or ``timeout`` s passed; return its last value."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value or time.monotonic() >= deadline:
+            return value
+        time.sleep(interval)
+
+
+class Ros:
+    """A private rclpy context with one node spun in a background thread."""
+
+    def __init__(self, name='fj_test'):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self):
+        try:
+            self.executor.spin()
+        except Exception:  # noqa: BLE001 - shutdown races end the thread quietly
+            pass
+
+    def close(self):
+        """Stop spinning and shut the context down."""
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        self.thread.join(2.0)
+
+    def call(self, srv_type, name, request, timeout=10.0):
+        """Call a service and return the response (AssertionError on timeout)."""
+        client = self.node.create_client(srv_type, name)
+        try:
+            assert client.wait_for_service(timeout_sec=timeout), f'no service {name}'
+            future = client.call_async(request)
+            assert wait_until(future.done, timeout), f'{name}: no response'
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def get_parameters(self, node, names, timeout=10.0):
+        """``name -> value`` of parameters of a remote node (fully qualified name)."""
+        response = self.call(GetParameters, f'{node}/get_parameters',
+                             GetParameters.Request(names=list(names)), timeout)
+        return {n: Parameter.from_parameter_msg(ParameterMsg(name=n, value=v)).value
+                for n, v in zip(names, response.values)}
+
+    def set_parameters(self, node, values, timeout=10.0):
+        """Set parameters of a remote node; return the list of SetParametersResult."""
+        params = [Parameter(n, value=v).to_parameter_msg() for n, v in values.items()]
+        response = self.call(SetParameters, f'{node}/set_parameters',
+                             SetParameters.Request(parameters=params), timeout)
+        return list(response.results)
+
+
+class Recorder:
+    """Messages of some topics as received by the test node: ``(receive time, msg)`` lists."""
+
+    def __init__(self, ros, topics):
+        self.ros = ros
+        self.messages = defaultdict(list)
+        self._lock = threading.Lock()
+        self.subs = {name: self.subscribe(name, msg_type) for name, msg_type in topics.items()}
+
+    def subscribe(self, name, msg_type):
+        """Add one subscription (reader depth :data:`DEEP`)."""
+        def on_message(msg, name=name):
+            with self._lock:
+                self.messages[name].append((time.monotonic(), msg))
+        sub = self.ros.node.create_subscription(msg_type, name, on_message, DEEP)
+        self.subs = getattr(self, 'subs', {})
+        self.subs[name] = sub
+        return sub
+
+    def matched(self, name):
+        """Return the number of publishers matched to the subscription of ``name``."""
+        return self.subs[name].get_publisher_count()
+
+    def get(self, name):
+        """Copy of the messages of ``name`` so far."""
+        with self._lock:
+            return list(self.messages[name])
+
+    def by_stamp(self, name):
+        """``stamp_ns -> msg`` of a stamped topic (the last message of each stamp)."""
+        return {stamp_ns(m.header.stamp): m for _, m in self.get(name)}
+
+
+class Process:
+    """One node (or fj-run) process with its output collected in the background."""
+
+    def __init__(self, cmd, env):
+        self.cmd = [str(c) for c in cmd]
+        self.proc = subprocess.Popen(self.cmd, stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     env=env, start_new_session=True)
+        self.lines = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        for raw in iter(self.proc.stdout.readline, b''):
+            self.lines.append(raw.decode(errors='replace').rstrip('\n'))
+        self.proc.stdout.close()
+
+    @property
+    def output(self):
+        """Everything the process printed so far."""
+        return '\n'.join(self.lines)
+
+    def alive(self):
+        """Return True while the process runs."""
+        return self.proc.poll() is None
+
+    def wait(self, timeout):
+        """Wait for exit and the end of its output; return the exit code (None: running)."""
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+        self._reader.join(2.0)
+        return self.proc.returncode
+
+    def stop(self, timeout=10.0):
+        """SIGINT, then SIGKILL after ``timeout``; return the exit code."""
+        if self.alive():
+            self.proc.send_signal(signal.SIGINT)
+        code = self.wait(timeout)
+        if code is None:
+            self.proc.kill()
+            code = self.wait(5.0)
+        return code
+
+
+def node_process(name, ros_args, env):
+    """Start the installed executable of node ``name`` with ``--ros-args ros_args``."""
+    return Process([find_executable(spec(name)), '--ros-args', *ros_args], env)
+
+
+def finite(values):
+    """Return True if every value is a finite number."""
+    return all(math.isfinite(v) for v in values)

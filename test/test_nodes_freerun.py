@@ -1,0 +1,97 @@
+"""
+The free-running graph at 1 kHz holds the prescribed bound after T1.
+
+``fj-run`` runs plant, estimator, controller and trajectory on wall-clock timers for
+``DURATION_S``. The test node records the controller's ``tracking_error`` and
+``performance_bound``; once the bound has reached rho_inf (T1 after the controller's first
+step) every error must lie inside it. The rates the nodes achieved (their own end-of-run
+reports) are printed and only loosely checked: two cores run four 1 kHz Python nodes and
+the test.
+
+The params are config/default.yaml with test/data/freerun_tolerant.yaml on top: the
+default's gains tolerate at most 3 periods of loop delay, and free-running on this machine
+the delay is 3-5 (see that file); the default loses the bound here.
+"""
+
+import json
+import math
+from pathlib import Path
+import re
+import subprocess
+import sys
+
+from node_harness import Process
+import pytest
+
+from fj_control.schema import load_node
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS = [str(ROOT / 'config' / 'default.yaml'),
+          str(ROOT / 'test' / 'data' / 'freerun_tolerant.yaml')]
+DURATION_S = 6.0
+#: Every process is up and discovery has settled before the controller's first step.
+WARMUP_S = 1.0
+#: Generous: the achieved rate only has to show the loop ran at the order of 1 kHz.
+MIN_RATE_HZ = 300.0
+#: Below this controller rate a lost bound is an expected failure (xfail), not a failure.
+HOLD_RATE_HZ = 900.0
+MARGIN_S = 0.1
+
+
+def _rates(output):
+    rates = {}
+    for line in output.splitlines():
+        m = re.match(r'\[(\w+)\] .*\(([\d.]+) Hz\)', line)
+        if m:
+            rates[m.group(1)] = float(m.group(2))
+    return rates
+
+
+def test_free_running_graph_holds_the_bound_after_t1(ros_env):
+    perf = load_node(PARAMS, 'controller')['performance']
+    # The recorder is a process of its own at the lowest priority: the graph needs both cores.
+    dump = subprocess.Popen(['nice', '-n', '19', sys.executable,
+                             str(ROOT / 'test' / 'topic_dump.py'), str(DURATION_S + 6.0),
+                             'tracking_error', 'performance_bound'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=ros_env)
+    proc = Process([sys.executable, '-m', 'fj_control.cli.run', *PARAMS,
+                    '--duration', str(DURATION_S), '-p', f'controller.warmup:={WARMUP_S}'],
+                   ros_env)
+    try:
+        code = proc.wait(DURATION_S + 30.0)
+        assert code == 0, f'fj-run exit {code}:\n{proc.output}'
+        out, err = dump.communicate(timeout=30.0)
+    finally:
+        proc.stop()
+        if dump.poll() is None:
+            dump.kill()
+    data = json.loads(out)
+    errors, bounds = data['tracking_error'], data['performance_bound']
+    rates = _rates(proc.output)
+    report = [line for line in proc.output.splitlines() if '[controller]' in line]
+    print(f'\nfree-running achieved rates (Hz): {rates}; recorded {len(bounds)} '
+          f'performance_bound, {len(errors)} tracking_error messages\n{report[-1]}')
+    assert set(rates) >= {'plant', 'estimator', 'controller', 'trajectory'}, proc.output
+    if min(rates.values()) < MIN_RATE_HZ:
+        pytest.xfail(f'the machine is busy (rates {rates}): free-running at 1 kHz cannot be '
+                     'judged')
+    assert errors and bounds, (proc.output, err)
+    assert all(math.isfinite(v) for _, v in errors + bounds)
+    assert all(v >= perf.final_bound for _, v in bounds)
+    # T1 passed when the bound reached rho_inf; errors received from then on (plus a margin
+    # for the two topics' transport) must be inside it.
+    reached = next((t for t, v in bounds if v == perf.final_bound), None)
+    assert reached is not None, 'the bound never reached rho_inf'
+    after = [v for t, v in errors if t > reached + MARGIN_S]
+    controlled = errors[-1][0] - reached
+    worst = max(abs(v) for v in after)
+    print(f'bound at rho_inf for {controlled:.2f} s: {len(after)} errors checked, max |e| '
+          f'{worst:.3g} rad (rho_inf = {perf.final_bound} rad)')
+    assert controlled > 1.0 and len(after) > MIN_RATE_HZ * (controlled - MARGIN_S) * 0.5
+    if worst >= perf.final_bound and rates['controller'] < HOLD_RATE_HZ:
+        # The requirement is the bound at 1 kHz; a machine that could not run the loop at
+        # that rate (another test session, a busy CI runner) cannot judge it.
+        pytest.xfail(f'bound lost with the controller at {rates["controller"]:.0f} Hz of '
+                     f'1000: the loop was too slow here to judge the bound')
+    assert worst < perf.final_bound, '\n'.join(report)

@@ -1,0 +1,109 @@
+"""
+A lockstep run of the four nodes reproduces the offline closed loop, bit for bit.
+
+``fj-run config/default.yaml --lockstep --duration 2`` starts plant, estimator, controller
+and trajectory as separate processes; the test node records ``joint_states`` (stamped: the
+measured state and the torque applied, so every output of every node in the loop) and the
+controller's ``tracking_error``.
+Every one of the 2001 steps must agree with :class:`fj_sim.offline.ClosedLoop` on the same
+params file within 1e-9 rad (float64 over CDR is exact, and the nodes call the core in the
+offline order with the same numbers, so the difference is expected to be exactly 0), and two
+runs must be identical.
+"""
+
+from pathlib import Path
+import sys
+
+from node_harness import Process, Recorder, Ros, wait_until
+import numpy as np
+import pytest
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+
+from fj_sim.offline import ClosedLoop
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS = [str(ROOT / 'config' / 'default.yaml')]
+DURATION = 2.0
+RUN_TIMEOUT_S = 60.0
+TOLERANCE_RAD = 1e-9
+
+
+@pytest.fixture(scope='module')
+def offline():
+    return ClosedLoop.from_files(PARAMS).run(DURATION)
+
+
+def lockstep_run(env):
+    """Run the graph once in lockstep; return the recorded arrays and fj-run's output."""
+    ros = Ros('lockstep_recorder')
+    try:
+        # Subscribe to tracking_error first, and to joint_states (which the plant counts
+        # before its first step: min_subscribers 3) only once the controller is matched
+        # and the plant's publisher is known: the new reader then matches it at once,
+        # before the plant sees it and starts, so that nothing of step 0 is missed.
+        rec = Recorder(ros, {'tracking_error': Float64})
+        proc = Process([sys.executable, '-m', 'fj_control.cli.run', *PARAMS, '--lockstep',
+                        '--duration', str(DURATION), '-p', 'plant.min_subscribers:=3'], env)
+        try:
+            matched = wait_until(lambda: rec.matched('tracking_error'), 20.0)
+            assert matched, f'the controller did not appear:\n{proc.output}'
+            assert wait_until(lambda: ros.node.count_publishers('joint_states'), 20.0)
+            rec.subscribe('joint_states', JointState)
+            code = proc.wait(RUN_TIMEOUT_S)
+            assert code == 0, f'fj-run exit {code}:\n{proc.output}'
+        finally:
+            proc.stop()
+        n = int(round(DURATION * 1000)) + 1
+        wait_until(lambda: len(rec.get('tracking_error')) >= n, 2.0)
+        js = rec.by_stamp('joint_states')
+        stamps = sorted(js)
+        assert stamps == [k * 1_000_000 for k in range(n)], proc.output
+        arrays = {
+            'q': [js[s].position[0] for s in stamps],
+            'theta': [js[s].position[1] for s in stamps],
+            'q_rate': [js[s].velocity[0] for s in stamps],
+            'theta_rate': [js[s].velocity[1] for s in stamps],
+            'applied': [js[s].effort[1] for s in stamps],
+            'spring': [js[s].effort[0] for s in stamps],
+            'tracking_error': [m.data for _, m in rec.get('tracking_error')],
+        }
+        return {k: np.array(v) for k, v in arrays.items()}, proc.output
+    finally:
+        ros.close()
+
+
+def _steps_per_s(output):
+    for line in output.splitlines():
+        if 'steps/s' in line:
+            return line.split('(')[1].split(' steps/s')[0]
+    return '?'
+
+
+def test_lockstep_matches_offline_and_repeats_bit_for_bit(ros_env, offline):
+    first, out1 = lockstep_run(ros_env)
+    s = offline.signals
+    expected = {'q': s['measured_link_angle'], 'theta': s['measured_motor_angle'],
+                'q_rate': s['measured_link_velocity'],
+                'theta_rate': s['measured_motor_velocity'], 'applied': s['applied_torque'],
+                'spring': s['spring_torque']}
+    n = s['time'].size
+    # y_d(t_k) is a pure function of t_k = k dt_ns 1e-9: the offline reference column.
+    error = first['q'] - s['reference']
+    offline_error = s['measured_link_angle'] - s['reference']
+    worst = float(np.max(np.abs(error - offline_error)))
+    te = first['tracking_error']
+    assert te.size == n, f'{te.size} tracking_error messages for {n} steps'
+    worst_te = float(np.max(np.abs(te - offline_error)))
+    print(f'\nlockstep vs offline over {n} steps: max |tracking error difference| '
+          f'{worst:.3g} rad (from joint_states), {worst_te:.3g} rad (controller '
+          f'tracking_error); {_steps_per_s(out1)} steps/s')
+    assert worst <= TOLERANCE_RAD and worst_te <= TOLERANCE_RAD
+    for name, values in expected.items():
+        np.testing.assert_allclose(first[name], values, rtol=0, atol=TOLERANCE_RAD,
+                                   err_msg=name)
+
+    second, out2 = lockstep_run(ros_env)
+    print(f'second run: {_steps_per_s(out2)} steps/s')
+    for name in first:
+        assert np.array_equal(first[name], second[name]), f'{name} differs between runs'
