@@ -24,8 +24,11 @@ test: setup
 lint: setup
 	$(FJ_VENV)/bin/ruff check .
 
+# The main job: the node graph on the simulated joint, 10 s of simulated time in lockstep
+# (reproducible, and equal to fj-simulate), recorded to runs/<timestamp>/ and analysed into
+# runs/<timestamp>/analysis/report.md.
 demo: setup
-	source scripts/env.sh; $(FJ_VENV)/bin/fj-run config/default.yaml --duration 10
+	source scripts/env.sh; $(FJ_VENV)/bin/fj-run config/default.yaml --lockstep --duration 10 --analyze
 
 bench: setup
 	source scripts/env.sh; $(FJ_VENV)/bin/fj-bench

@@ -94,6 +94,11 @@ NODES: tuple[NodeSpec, ...] = (
 )
 
 
+#: The recorder: started first when a run is recorded; counted as a joint_states subscriber,
+#: so that in lockstep the plant waits for it before the first step.
+RECORDER = NodeSpec('recorder', 'recorder', ('joint_states',))
+
+
 def spec(name: str) -> NodeSpec:
     """Return the spec of the node called ``name``."""
     for s in NODES:
@@ -180,7 +185,8 @@ def normalize_namespace(namespace: str) -> str:
 
 def graph(params_files: Iterable[str | Path], *, namespace: str = '/', lockstep: bool = False,
           duration: float | None = None, overrides: Iterable[str] = (),
-          nodes: Sequence[NodeSpec] = NODES) -> list[NodeLaunch]:
+          nodes: Sequence[NodeSpec] = NODES, record: str | Path | None = None
+          ) -> list[NodeLaunch]:
     """
     Describe the graph to start.
 
@@ -199,6 +205,9 @@ def graph(params_files: Iterable[str | Path], *, namespace: str = '/', lockstep:
         ``NODE.PARAM:=VALUE`` strings; ``NODE`` ``*`` means every node.
     nodes
         The nodes to start (default: all of :data:`NODES`).
+    record
+        Bag directory to record the run to (the recorder is then started first, with the
+        params files attached to the bag); None: no recorder.
 
     Returns
     -------
@@ -209,6 +218,12 @@ def graph(params_files: Iterable[str | Path], *, namespace: str = '/', lockstep:
     files = tuple(str(Path(p)) for p in params_files)
     ns = normalize_namespace(namespace)
     parsed = [parse_override(text) for text in overrides]
+    if record is not None:
+        nodes = (RECORDER, *nodes)
+        parsed.append(('recorder', 'output', str(record)))
+        parsed.append(('recorder', 'params_files', [str(Path(p).resolve()) for p in files]))
+        # Publishers appear while the others start: keep discovering for a while.
+        parsed.append(('recorder', 'discovery_timeout', 15.0))
     js_subscribers = sum('joint_states' in s.subscribes for s in nodes)
     out = []
     for s in nodes:

@@ -69,6 +69,9 @@ def node_groups(node: str) -> dict[str, tuple[str, type]]:
                   'differentiator': ('differentiator', DifferentiatorParams)}
     elif node == 'trajectory':
         groups = {'trajectory': ('', TrajectoryParams)}
+    elif node == 'recorder':
+        from fj_control.recording_params import RecorderParams
+        groups = {'recorder': ('', RecorderParams)}
     else:
         raise KeyError(f'no parameter schema for node {node!r}')
     return {'loop': ('', LoopParams), **groups}

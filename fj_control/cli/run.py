@@ -1,5 +1,5 @@
 """
-Start the node graph (plant, estimator, controller, trajectory) as separate processes.
+Start the node graph (plant, estimator, controller, trajectory, recorder) as processes.
 
 Each node runs as ``ros2 run fj_control NODE --ros-args --params-file ...`` would: the
 installed executable (``<prefix>/lib/fj_control/NODE`` from the ament index, else the one
@@ -17,12 +17,17 @@ With ``--lockstep`` the nodes run on the plant's simulated clock (``use_sim_time
 ``--duration`` is simulated time: the plant finishes after the step at that time, which
 makes a run of given length reproducible bit for bit.
 
+Recording: unless ``--no-record``, the recorder is started first and writes the run to
+``--record DIR`` (default ``runs/<UTC timestamp>``); it is stopped last, so the bag holds
+everything the nodes published and is finished cleanly. ``--analyze`` then runs
+``fj-analyze`` on the bag into ``DIR/analysis``.
+
 Every node gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the caller's ROS_DOMAIN_ID (as
 set by scripts/env.sh), or one derived from this process's id.
 
 Examples::
 
-    fj-run config/default.yaml --duration 10
+    fj-run config/default.yaml --duration 10 --analyze
     fj-run config/default.yaml config/method_m2.yaml --lockstep --duration 5
     fj-run config/default.yaml -p controller.k1:=12.0 -p '*.step_timeout:=5.0'
 """
@@ -151,12 +156,13 @@ class Runner:
             if duration is not None and time.monotonic() - start >= duration:
                 return f'duration {duration:g} s elapsed'
 
-    def stop(self) -> None:
-        """SIGINT every running node; SIGTERM, then SIGKILL, the ones that do not stop."""
+    def stop(self, exclude: Sequence[str] = ()) -> None:
+        """SIGINT every running node (but ``exclude``); SIGTERM, then SIGKILL, stragglers."""
         self.stopping = True
         for sig, grace in ((signal.SIGINT, self.grace), (signal.SIGTERM, TERM_GRACE_S),
                            (signal.SIGKILL, TERM_GRACE_S)):
-            running = [(n, p) for n, p in self.procs.items() if p.poll() is None]
+            running = [(n, p) for n, p in self.procs.items()
+                       if p.poll() is None and n not in exclude]
             if not running:
                 break
             if sig != signal.SIGINT:
@@ -173,6 +179,8 @@ class Runner:
                     proc.wait(max(0.0, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
                     pass
+        if exclude:
+            return
         for t in self.threads:
             t.join(1.0)
         if self.tmpdir is not None:
@@ -204,6 +212,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                    help="lockstep simulation on the plant's clock (use_sim_time)")
     p.add_argument('-p', '--param', action='append', default=[], metavar='NODE.PARAM:=VALUE',
                    help='override one parameter of one node (NODE * for all); repeatable')
+    p.add_argument('--record', metavar='DIR', default=None,
+                   help='bag directory to record to (default: runs/<UTC timestamp>)')
+    p.add_argument('--no-record', action='store_true', help='do not start the recorder')
+    p.add_argument('--analyze', action='store_true',
+                   help='after the run, analyse the bag into DIR/analysis (fj-analyze)')
     p.add_argument('--grace', type=float, default=DEFAULT_GRACE_S,
                    help=f'seconds a node gets to stop after SIGINT (default {DEFAULT_GRACE_S})')
     args = p.parse_args(argv)
@@ -215,11 +228,18 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``fj-run``; returns the exit status."""
     args = parse_args(argv)
+    record = None
+    if not args.no_record:
+        stamp = time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())
+        record = Path(args.record) if args.record else Path('runs') / stamp
+        if record.exists():
+            print(f'fj-run: {record} exists; choose a new --record directory', file=sys.stderr)
+            return 2
     try:
         check_params(args.params, args.param, namespace=args.namespace)
         launches = graph(args.params, namespace=args.namespace, lockstep=args.lockstep,
                          duration=args.duration if args.lockstep else None,
-                         overrides=args.param)
+                         overrides=args.param, record=record)
         for launch in launches:
             find_executable(launch.spec)
     except (ParamsError, FileNotFoundError) as exc:
@@ -242,10 +262,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         why = runner.wait(None if args.lockstep else args.duration)
         runner.say('fj-run', f'{why}: stopping')
     finally:
+        # The recorder last: it must see the others' final messages and finish the bag.
+        runner.stop(exclude=('recorder',))
         runner.stop()
         for s, handler in old.items():
             signal.signal(s, handler)
-    return runner.exit_code()
+    code = runner.exit_code()
+    if record is not None:
+        runner.say('fj-run', f'bag: {record}')
+        if args.analyze:
+            from fj_control.cli.analyze import main as analyze
+            out = record / 'analysis'
+            status = analyze([str(record), '--out', str(out)])
+            runner.say('fj-run', f'analysis: {out / "report.md"}' if status == 0
+                       else f'fj-analyze failed with status {status}')
+            code = code or status
+    return code
 
 
 if __name__ == '__main__':
