@@ -55,7 +55,7 @@ def test_free_running_graph_holds_the_bound_after_t1(ros_env):
                              'tracking_error', 'performance_bound'],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=ros_env)
-    proc = Process([sys.executable, '-m', 'fj_control.cli.run', *PARAMS,
+    proc = Process([sys.executable, '-m', 'fj_control.cli.run', *PARAMS, '--no-record',
                     '--duration', str(DURATION_S), '-p', f'controller.warmup:={WARMUP_S}'],
                    ros_env)
     try:

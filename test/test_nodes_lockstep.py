@@ -43,8 +43,9 @@ def lockstep_run(env):
         # and the plant's publisher is known: the new reader then matches it at once,
         # before the plant sees it and starts, so that nothing of step 0 is missed.
         rec = Recorder(ros, {'tracking_error': Float64})
-        proc = Process([sys.executable, '-m', 'fj_control.cli.run', *PARAMS, '--lockstep',
-                        '--duration', str(DURATION), '-p', 'plant.min_subscribers:=3'], env)
+        proc = Process([sys.executable, '-m', 'fj_control.cli.run', *PARAMS, '--no-record',
+                        '--lockstep', '--duration', str(DURATION),
+                        '-p', 'plant.min_subscribers:=3'], env)
         try:
             matched = wait_until(lambda: rec.matched('tracking_error'), 20.0)
             assert matched, f'the controller did not appear:\n{proc.output}'
