@@ -188,31 +188,38 @@ class Istd(_Differentiator):
         n = self.substeps
         h = dt / n
         hh = 0.5 * h
+        h6 = h / 6.0
         v1, v2 = self.v1, self.v2
         r0 = self.r_prev
         dr = (r - r0) / n
         tanh, copysign = math.tanh, math.copysign
         ha1, hb1, c1, ha2, hb2, c2 = self._ha1, self._hb1, self.c1, self._ha2, self._hb2, self.c2
         r2, inv_speed = self._r2, 1.0 / self.speed
-
-        def accel(a: float, b: float, rr: float) -> float:
-            e = a - rr
-            w = b * inv_speed
-            return r2 * (-e - copysign((ha1 * abs(tanh(hb1 * e))) ** c1, e)
-                         - w - copysign((ha2 * abs(tanh(hb2 * w))) ** c2, w))
-
         for i in range(n):
             ra = r0 + dr * i
             rm = ra + 0.5 * dr
-            k1b = accel(v1, v2, ra)
+            # Four evaluations of v2' = R^2 (-e - Sig(e) - w - Sig(w)), e = v1 - r, w = v2/R.
+            e = v1 - ra
+            w = v2 * inv_speed
+            k1b = r2 * (-e - copysign((ha1 * abs(tanh(hb1 * e))) ** c1, e)
+                        - w - copysign((ha2 * abs(tanh(hb2 * w))) ** c2, w))
             k2a = v2 + hh * k1b
-            k2b = accel(v1 + hh * v2, k2a, rm)
+            e = v1 + hh * v2 - rm
+            w = k2a * inv_speed
+            k2b = r2 * (-e - copysign((ha1 * abs(tanh(hb1 * e))) ** c1, e)
+                        - w - copysign((ha2 * abs(tanh(hb2 * w))) ** c2, w))
             k3a = v2 + hh * k2b
-            k3b = accel(v1 + hh * k2a, k3a, rm)
+            e = v1 + hh * k2a - rm
+            w = k3a * inv_speed
+            k3b = r2 * (-e - copysign((ha1 * abs(tanh(hb1 * e))) ** c1, e)
+                        - w - copysign((ha2 * abs(tanh(hb2 * w))) ** c2, w))
             k4a = v2 + h * k3b
-            k4b = accel(v1 + h * k3a, k4a, ra + dr)
-            v1 += h / 6.0 * (v2 + 2.0 * (k2a + k3a) + k4a)
-            v2 += h / 6.0 * (k1b + 2.0 * (k2b + k3b) + k4b)
+            e = v1 + h * k3a - (ra + dr)
+            w = k4a * inv_speed
+            k4b = r2 * (-e - copysign((ha1 * abs(tanh(hb1 * e))) ** c1, e)
+                        - w - copysign((ha2 * abs(tanh(hb2 * w))) ** c2, w))
+            v1 += h6 * (v2 + 2.0 * (k2a + k3a) + k4a)
+            v2 += h6 * (k1b + 2.0 * (k2b + k3b) + k4b)
         self.v1, self.v2, self.r_prev = v1, v2, r
         return v2
 
