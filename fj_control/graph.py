@@ -18,7 +18,7 @@ the node declares them like any other and ``fj-run`` checks them before starting
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -27,14 +27,13 @@ import yaml
 
 from fj_control.params import (
     build,
-    check_field,
     node_params,
     param,
     ParamsError,
     parse_override,
     read_params_file,
 )
-from fj_control.schema import build_node, declared_names
+from fj_control.schema import build_node, check_files, declared_names
 
 PACKAGE = 'fj_control'
 
@@ -261,8 +260,7 @@ def check_params(files: Iterable[str | Path], overrides: Iterable[str] = (),
     :func:`fj_control.schema.check_files` extended by the node-shell parameters and
     ``use_sim_time`` (rclpy ignores an unknown name silently: a typo would pass), then every
     node's params dataclasses built from the merged values, as the node will build them (so
-    relations between parameters are checked too). rclpy's own type rule (a YAML ``2`` for
-    a double) is left to the node.
+    relations between parameters and the values of overrides are checked too).
 
     Raises
     ------
@@ -271,44 +269,7 @@ def check_params(files: Iterable[str | Path], overrides: Iterable[str] = (),
 
     """
     files, overrides = list(files), list(overrides)
-    known = {s.name: _allowed(s.name) for s in nodes}
-    every: dict[str, tuple[str, type | None]] = {}
-    for names in known.values():
-        every.update(names)
-
-    def check(where: str, allowed: Mapping[str, tuple[str, type | None]], name: str,
-              value: Any, typed: bool) -> None:
-        if name not in allowed:
-            raise ParamsError(f'{where}: unknown parameter {name!r}')
-        f, cls = allowed[name]
-        if not typed:
-            return
-        if cls is None:
-            if not isinstance(value, bool):
-                raise ParamsError(f'{where}: {name} = {value!r}: must be a bool')
-            return
-        try:
-            check_field(cls, f, value)
-        except ParamsError as exc:
-            raise ParamsError(f'{where}: {exc}') from exc
-
-    for path in files:
-        for key, values in read_params_file(path).items():
-            node = key.rsplit('/', 1)[-1]
-            allowed = every if node == '**' else known.get(node)
-            if allowed is None:
-                continue  # an entry for a node outside this graph is not ours to check
-            for name, value in values.items():
-                check(f'{path}: {key}', allowed, name, value, node != '**')
-    for text in overrides:
-        target, name, value = parse_override(text)
-        if target != '*' and target not in known:
-            raise ParamsError(f'override {text!r}: unknown node {target!r}; nodes: '
-                              f'{", ".join(known)}')
-        if target == '*':
-            check(f'override {text!r}', every, name, value, False)
-        else:
-            check(f'override {text!r}', known[target], name, value, True)
+    check_files(files, overrides, extra={s.name: _allowed(s.name) for s in nodes})
     for s in nodes:
         values = node_params(files, s.name, namespace, overrides)
         build_node(s.name, values)

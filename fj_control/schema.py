@@ -132,9 +132,19 @@ def load_node(files: Iterable[str | Path], node: str, namespace: str = '/',
     return build_node(node, node_params(files, node, namespace, overrides))
 
 
-def check_files(files: Iterable[str | Path], overrides: Iterable[str] = ()) -> None:
+def check_files(files: Iterable[str | Path], overrides: Iterable[str] = (),
+                extra: Mapping[str, Mapping[str, tuple[str, type | None]]] | None = None
+                ) -> None:
     """
     Reject parameters that no node declares (typos), naming file, entry and parameter.
+
+    Parameters
+    ----------
+    files, overrides
+        Params files and ``NODE.PARAM:=VALUE`` strings.
+    extra
+        More names a node declares beyond its schema (the node shells' own parameters):
+        ``node -> {name: (field, dataclass)}``; a dataclass of None means a bool.
 
     Raises
     ------
@@ -142,7 +152,11 @@ def check_files(files: Iterable[str | Path], overrides: Iterable[str] = ()) -> N
         For the first unknown name or badly typed value.
 
     """
-    known = {node: declared_names(node) for node in NODES}
+    known: dict[str, dict[str, tuple[str, type | None]]] = {
+        node: {name: (field, cls) for name, (_, field, cls) in declared_names(node).items()}
+        for node in NODES}
+    for node, names in (extra or {}).items():
+        known.setdefault(node, {}).update(names)
     every = set().union(*known.values())
     for path in files:
         for key, values in read_params_file(path).items():
@@ -154,18 +168,25 @@ def check_files(files: Iterable[str | Path], overrides: Iterable[str] = ()) -> N
                 if name not in allowed:
                     raise ParamsError(f'{path}: {key}: unknown parameter {name!r}')
                 if node != '**':
-                    _, field, cls = allowed[name]
+                    field, cls = allowed[name]
                     try:
-                        check_field(cls, field, value)
+                        if cls is None:
+                            if not isinstance(value, bool):
+                                raise ParamsError(f'{field} = {value!r}: must be a bool')
+                        else:
+                            check_field(cls, field, value)
                     except ParamsError as exc:
                         prefix = name[:-len(field)]
                         raise ParamsError(f'{path}: {key}: {prefix}{exc}') from exc
     for text in overrides:
         target, name, _ = parse_override(text)
         if target != '*' and target not in known:
-            raise ParamsError(f'override {text!r}: unknown node {target!r}')
-        if target != '*' and name not in known[target]:
-            raise ParamsError(f'override {text!r}: {target} has no parameter {name!r}')
+            raise ParamsError(f'override {text!r}: unknown node {target!r}; nodes: '
+                              f'{", ".join(known)}')
+        allowed = every if target == '*' else known[target]
+        if name not in allowed:
+            where = 'no node' if target == '*' else target
+            raise ParamsError(f'override {text!r}: {where} has no parameter {name!r}')
 
 
 def to_ros_parameters(node: str, groups: Mapping[str, Any]) -> dict[str, Any]:

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from fj_control.analyze.report import fmt
 from fj_control.differentiators import Istd, Mtd, Smtd
 from fj_control.metrics import run_metrics
 from fj_control.performance import Eftpf, Exponential, Phi, Vartheta, Xi
@@ -165,16 +166,6 @@ def _files(base: str, method: str, scenario: str) -> list[Path]:
             *(CONFIG / f for f in SCENARIOS[scenario])]
 
 
-def _fmt(v: Any) -> str:
-    if v is None:
-        return '-'
-    if isinstance(v, bool):
-        return 'yes' if v else 'no'
-    if isinstance(v, float):
-        return f'{v:.3g}'
-    return str(v)
-
-
 def methods_section(out: Path, duration: float) -> tuple[str, dict]:
     """M1-M4 x two scenarios x (paper, default): metrics table and figures."""
     plt = _plt()
@@ -193,7 +184,7 @@ def methods_section(out: Path, duration: float) -> tuple[str, dict]:
                 m = run_metrics(run)
                 results[f'{base}/{scenario}/{method}'] = m
                 rows.append(f'| {base} | {scenario} | {method} | '
-                            + ' | '.join(_fmt(m[k]) for k in keys) + f' | {CLAIMS[method]} |')
+                            + ' | '.join(fmt(m[k]) for k in keys) + f' | {CLAIMS[method]} |')
                 s = run.signals
                 shown = np.abs(s['error']) < 5.0
                 ax[0].plot(s['time'][shown], s['error'][shown], lw=0.8, label=method)

@@ -53,8 +53,9 @@ from typing import Any
 
 from fj_control import __version__
 from fj_control.bag import BagError, BagWriter, open_bag
+from fj_control.graph import check_params
 from fj_control.params import ParamsError
-from fj_control.schema import check_files, load_node, make_component, to_ros_parameters
+from fj_control.schema import load_node, make_component, to_ros_parameters
 from fj_control.topics import FLOAT64, float64, JOINT_STATE, joint_state
 
 #: Default names of the re-run outputs; next to the inputs in a bag with absolute or
@@ -230,7 +231,7 @@ def rerun(bag_path: Path | str, files: Sequence[str | Path], overrides: Iterable
 
     """
     files, overrides = list(files), list(overrides)
-    check_files(files, overrides)
+    check_params(files, overrides)
     result = RerunResult()
     est_groups = load_node(files, 'estimator', '/', overrides)
     result.groups['estimator'] = est_groups

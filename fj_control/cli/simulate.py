@@ -24,9 +24,10 @@ import tempfile
 
 from fj_control.bag import BagError, BagWriter
 from fj_control.cli.progress import Progress
+from fj_control.graph import check_params
 from fj_control.metrics import run_metrics
 from fj_control.params import ParamsError
-from fj_control.schema import check_files, load_node, NODES
+from fj_control.schema import load_node, NODES
 
 
 def parser() -> argparse.ArgumentParser:
@@ -59,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from fj_sim.offline import ClosedLoop
     try:
-        check_files(args.params, args.param)
+        # The graph's check: a params file that fj-run accepts (node-shell parameters
+        # included) is accepted here too.
+        check_params(args.params, args.param)
         groups = {node: load_node(args.params, node, '/', args.param) for node in NODES}
         loop = ClosedLoop(groups)
     except ParamsError as exc:

@@ -184,7 +184,8 @@ def _declaration(cls: type, f: Any) -> tuple[Any, ParameterDescriptor]:
     d = descriptor(cls, f)
     default = f.default_factory() if callable(f.default_factory) else f.default
     if isinstance(default, tuple):
-        strings = any(isinstance(v, str) for v in default)
+        # The element type comes from the field's type, not the default (which may be empty).
+        strings = typing.get_args(typing.get_type_hints(cls)[f.name])[:1] == (str,)
         if not default:
             # rclpy infers no type from an empty list: declare the type, value unset.
             return (Parameter.Type.STRING_ARRAY if strings else Parameter.Type.DOUBLE_ARRAY), d

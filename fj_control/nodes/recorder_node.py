@@ -53,15 +53,8 @@ import signal
 import socket
 import sys
 import time
-import typing
 from typing import Any
 
-from rcl_interfaces.msg import (
-    FloatingPointRange,
-    IntegerRange,
-    ParameterDescriptor,
-    SetParametersResult,
-)
 from rcl_interfaces.srv import GetParameters, ListParameters
 import rclpy
 from rclpy.callback_groups import CallbackGroup
@@ -70,7 +63,7 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.parameter import parameter_value_to_python
 from rclpy.qos import (
     DurabilityPolicy,
     HistoryPolicy,
@@ -91,7 +84,7 @@ from fj_control.bag import (
 )
 from fj_control.bag.metadata import METADATA_FILE
 from fj_control.bag.msgdefs import SEPARATOR
-from fj_control.params import build, ParamsError, replace
+from fj_control.nodes.common import SchemaParameters, StartupError
 from fj_control.recording_params import (
     CLOCK_TOPIC,
     default_output,
@@ -112,8 +105,6 @@ HOUSEKEEPING_S = 1.0
 CLOCK_HISTORY = 20000
 PROBE_BYTES = 64 * 1024
 _CONTRACT = {t.name: t for t in TOPICS}
-_DBL_MAX = sys.float_info.max
-_INT_RANGE = (-(2 ** 63), 2 ** 63 - 1)
 
 
 class RecorderError(Exception):
@@ -121,60 +112,6 @@ class RecorderError(Exception):
 
 
 # -- parameters -------------------------------------------------------------------------------
-
-def declare_params(node: Node, cls: type, prefix: str = '') -> Any:
-    """
-    Declare every field of a params dataclass as a ROS parameter and build the dataclass.
-
-    Descriptors carry the field's description, range (numbers), choices and read-only flag;
-    rclpy enforces type and range, the dataclass the relations between fields.
-
-    Raises
-    ------
-    ParamsError
-        If the values break the dataclass's rules.
-
-    """
-    hints = typing.get_type_hints(cls)
-    values: dict[str, Any] = {}
-    for f in dataclasses.fields(cls):
-        name = f'{prefix}.{f.name}' if prefix else f.name
-        meta = f.metadata
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        descriptor = ParameterDescriptor(description=meta.get('description', ''),
-                                         read_only=bool(meta.get('read_only')))
-        if meta.get('choices'):
-            descriptor.additional_constraints = f'one of: {", ".join(meta["choices"])}'
-        low, high = meta.get('low'), meta.get('high')
-        hint = hints[f.name]
-        if hint is float and (low is not None or high is not None):
-            descriptor.floating_point_range = [FloatingPointRange(
-                from_value=float(low) if low is not None else -_DBL_MAX,
-                to_value=float(high) if high is not None else _DBL_MAX, step=0.0)]
-        elif hint is int and (low is not None or high is not None):
-            descriptor.integer_range = [IntegerRange(
-                from_value=int(low) if low is not None else _INT_RANGE[0],
-                to_value=int(high) if high is not None else _INT_RANGE[1], step=0)]
-        value: Any = default
-        if isinstance(default, tuple):
-            # An empty list has no ROS type of its own: declare the array type instead.
-            value = list(default) if default else _array_type(hint)
-        parameter = node.declare_parameter(name, value, descriptor)
-        got = parameter.value
-        if got is None:
-            got = ()
-        elif isinstance(got, (list, tuple, array.array)):
-            got = tuple(got)
-        values[f.name] = got
-    return build(cls, values)
-
-
-def _array_type(hint: Any) -> Parameter.Type:
-    args = typing.get_args(hint)
-    item = args[0] if args else str
-    return {str: Parameter.Type.STRING_ARRAY, float: Parameter.Type.DOUBLE_ARRAY,
-            int: Parameter.Type.INTEGER_ARRAY, bool: Parameter.Type.BOOL_ARRAY}[item]
-
 
 def _jsonable(value: Any) -> Any:
     if isinstance(value, (array.array, tuple, list)):
@@ -389,10 +326,11 @@ class RecorderNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
         try:
-            self.loop = declare_params(self, LoopParams)
-            self.params: RecorderParams = declare_params(self, RecorderParams)
-        except ParamsError as exc:
+            self.schema_params = SchemaParameters(self, NODE_NAME, self._on_change)
+        except StartupError as exc:
             raise RecorderError(f'invalid parameters: {exc}') from None
+        self.loop = self.schema_params.groups['loop']
+        self.params: RecorderParams = self.schema_params.groups['recorder']
         use_sim_time = bool(self.get_parameter('use_sim_time').value)
         self.clock_mode = 'lockstep' if self.loop.lockstep else (
             'sim_time' if use_sim_time else 'wall')
@@ -435,7 +373,6 @@ class RecorderNode(Node):
                         recorded_topics(self.params, use_sim_time or self.loop.lockstep)]
         self._clock_topic = next((t for t in self._topics if t.name == CLOCK_TOPIC
                                   and use_sim_time), None)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
         # The one timer: takes the messages, flushes, discovers. Wall clock (steady): it must
         # keep running when /clock (simulated time) stops.
         self._timer = self.create_timer(POLL_S, self._tick,
@@ -494,15 +431,9 @@ class RecorderNode(Node):
         for name, data in attachments:
             bag.add_attachment(name, data, 'application/yaml')
 
-    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        names = {f.name for f in dataclasses.fields(RecorderParams)}
-        changes = {p.name: p.value for p in parameters if p.name in names}
-        if changes:
-            try:
-                self.params = replace(self.params, **changes)
-            except ParamsError as exc:
-                return SetParametersResult(successful=False, reason=str(exc))
-        return SetParametersResult(successful=True)
+    def _on_change(self, changed: set[str], old: dict[str, Any], new: dict[str, Any]) -> None:
+        # Validated by SchemaParameters; only the non-read-only fields can change here.
+        self.params = new['recorder']
 
     # -- discovery ----------------------------------------------------------------------------
 
