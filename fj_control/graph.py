@@ -60,6 +60,13 @@ class ControllerShellParams:
                           'long before the first step (processes still starting make the '
                           'first periods irregular, and the start-up transient is the most '
                           'sensitive part of the run), s', low=0.0, high=60.0)
+    input_timeout: float = param(0.05, 'free-running: once controlling, an input (joint '
+                                 'state, reference, disturbance estimate) older than this '
+                                 'latches a fault: zero torque until reset (~/reset), s',
+                                 low=0.0, open_low=True)
+    fault_auto_reset: float = param(0.0, 'free-running: clear a latched fault by itself once '
+                                    'every input has been fresh for this long, s; 0: only '
+                                    'the ~/reset service clears it', low=0.0, high=3600.0)
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,27 @@ class LoopParams:
                            'for each command (use with use_sim_time)', read_only=True)
     step_timeout: float = param(2.0, 'lockstep: a missing message is reported after this '
                                 'long, s', low=0.0, open_low=True)
+    executor: str = param('events', 'rclpy executor that spins the node: events '
+                          '(rclpy.experimental.EventsExecutor) or single_threaded '
+                          '(SingleThreadedExecutor); see the README, Performance',
+                          choices=('events', 'single_threaded'), read_only=True)
+    telemetry_period: float = param(0.1, 'loop timing (~/loop_timing) is published in batches '
+                                    'this often, s', low=0.01, high=10.0, read_only=True)
+    diagnostics_period: float = param(1.0, 'status on /diagnostics is published this often, s',
+                                      low=0.05, high=60.0, read_only=True)
+    stamp_future_tolerance: float = param(0.05, 'free-running: a message stamped more than '
+                                          'this far ahead of the node clock is rejected, s',
+                                          low=0.0, open_low=True)
+    stamp_max_age: float = param(1.0, 'free-running: a message stamped more than this far '
+                                 'behind the node clock is rejected, s', low=0.0,
+                                 open_low=True)
+    position_limit: float = param(100.0, 'joint_states: |position| above this is physically '
+                                  'impossible for the joint and rejected, rad', low=0.0,
+                                  open_low=True)
+    velocity_limit: float = param(1000.0, 'joint_states: |velocity| above this is rejected, '
+                                  'rad/s', low=0.0, open_low=True)
+    effort_limit: float = param(1.0e5, 'joint_states: |effort| above this is rejected, N m',
+                                low=0.0, open_low=True)
 
 
 def _plant_groups() -> dict[str, tuple[str, type]]:

@@ -14,6 +14,25 @@ from dataclasses import dataclass
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 FLOAT64 = 'std_msgs/msg/Float64'
 CLOCK = 'rosgraph_msgs/msg/Clock'
+FLOAT64_ARRAY = 'std_msgs/msg/Float64MultiArray'
+DIAGNOSTIC_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
+
+#: Nodes that publish ``<node>/loop_timing`` (their private ``~/loop_timing``).
+TIMED_NODES = ('plant', 'estimator', 'controller', 'trajectory')
+
+#: Columns of each node's loop_timing batch (all in s). ``time``: system clock (s since the
+#: epoch) when the period's work began; ``period``: steady-clock time since the previous one;
+#: ``input_age``: ``time`` minus the stamp of the input used (for the plant: since the
+#: command used arrived); ``latency``: joint-state stamp to torque_command publish. Ages and
+#: latency are measured free-running only (in lockstep stamps are simulated time): there the
+#: columns are ``time, period``.
+TIMING_COLUMNS = {
+    'plant': ('time', 'period', 'input_age'),
+    'estimator': ('time', 'period', 'input_age'),
+    'controller': ('time', 'period', 'input_age', 'latency'),
+    'trajectory': ('time', 'period'),
+}
+TIMING_COLUMNS_LOCKSTEP = ('time', 'period')
 
 
 @dataclass(frozen=True)
@@ -50,6 +69,13 @@ TOPICS: tuple[Topic, ...] = (
     Topic('tracking_error', FLOAT64, 'controller', (), 'rad', 'e = q - y_d'),
     Topic('performance_bound', FLOAT64, 'controller', (), 'rad', 'rho(t), Eq.(20)'),
     Topic('transformed_error', FLOAT64, 'controller', (), '1', 'epsilon1 of Eq.(25)'),
+    *(Topic(f'{node}/loop_timing', FLOAT64_ARRAY, node, (), 's',
+            'loop telemetry in batches every telemetry_period: rows = periods, columns '
+            f'{", ".join(TIMING_COLUMNS[node])} (dim[1].label lists them)')
+      for node in TIMED_NODES),
+    Topic('/diagnostics', DIAGNOSTIC_ARRAY, 'every node', (), '-',
+          'one status per node every diagnostics_period: level OK/WARN/ERROR, fault state, '
+          'message counters, achieved rate, period and input-age percentiles'),
     Topic('/clock', CLOCK, 'plant (lockstep only)', ('all nodes',), 's',
           'simulation time; the plant advances it one control period per step'),
 )
