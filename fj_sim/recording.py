@@ -7,6 +7,10 @@ simulated time t_k (log time = publish time = t_k: an offline run has no transpo
 ``/torque_command``, ``/tracking_error``, ``/performance_bound``, ``/transformed_error``
 and ``/clock`` (absolute, as ``ros2 bag record`` names the topics of a root-namespace
 graph). So ``fj-analyze`` reads a simulated run exactly as a recorded one.
+
+There is no loop telemetry offline: no ``<node>/loop_timing`` and no ``/diagnostics`` (an
+offline step has no wall-clock period, input age or latency to measure); the analyser says
+so in its notes and reports loop timing only for recorded runs.
 """
 
 from __future__ import annotations

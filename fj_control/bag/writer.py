@@ -761,7 +761,15 @@ def _field(obj: Any, name: str) -> Any:
 
 
 def _plain(obj: Any) -> Any:
-    """Convert numpy arrays/scalars, dataclasses and tuples to what mcap_ros2 accepts."""
+    """
+    Convert numpy arrays/scalars, dataclasses and tuples to what mcap_ros2 accepts.
+
+    rclpy holds a ``byte`` field (``DiagnosticStatus.level``) as a 1-byte ``bytes``;
+    mcap_ros2 wants an int there, so a 1-byte ``bytes`` becomes its value (a ``uint8[]``
+    of length 1 given as ``bytes`` is encoded by the first attempt, before this fallback).
+    """
+    if isinstance(obj, bytes) and len(obj) == 1:
+        return obj[0]
     if hasattr(obj, 'tolist') and not isinstance(obj, (bytes, bytearray)):
         return obj.tolist()
     if isinstance(obj, Mapping):
