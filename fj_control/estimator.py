@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import math
 
-from fj_control.params import param
+from fj_control.params import param, ParamsError
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,12 @@ class EstimatorParams:
     filter_initialization: str = param('measurement', 'filter start: measurement (x_f(0) = '
                                        "x(0)) or zero (the paper's x_f(0) = 0)",
                                        choices=('measurement', 'zero'))
+
+    def __post_init__(self) -> None:
+        # Eq.(59): beta > 0 needs 1/k - 1 > 0.
+        if not self.filter_constant < 1.0:
+            raise ParamsError(f'filter_constant = {self.filter_constant}: must be < 1 '
+                              '(stability condition of Eq.(59): 1/k - 1 > 0)')
 
 
 class UnknownStateEstimator:

@@ -33,7 +33,9 @@ from fj_control.params import (
     parse_override,
     read_params_file,
 )
+from fj_control.performance import make_performance
 from fj_control.schema import build_node, check_files, declared_names
+from fj_control.trajectories import Trajectory
 
 PACKAGE = 'fj_control'
 
@@ -277,16 +279,79 @@ def check_params(files: Iterable[str | Path], overrides: Iterable[str] = (),
     """
     files, overrides = list(files), list(overrides)
     check_files(files, overrides, extra={s.name: _allowed(s.name) for s in nodes})
+    built: dict[str, dict[str, Any]] = {}
     for s in nodes:
         values = node_params(files, s.name, namespace, overrides)
-        build_node(s.name, values)
-        for prefix, cls in shell_groups(s.name).values():
+        built[s.name] = build_node(s.name, values)
+        for group, (prefix, cls) in shell_groups(s.name).items():
             p = f'{prefix}.' if prefix else ''
             own = {f.name: values[p + f.name] for f in fields(cls) if p + f.name in values}
             try:
-                build(cls, own)
+                built[s.name][group] = build(cls, own)
             except ParamsError as exc:
                 raise ParamsError(f'{s.name}: {p}{exc}') from exc
+    check_relations(built)
+
+
+#: Node-shell timeouts that must exceed one control period: shorter, every input is stale
+#: (or every command too old) at every period.
+_PERIOD_TIMEOUTS = (('plant', 'command_timeout'), ('controller', 'input_timeout'),
+                    ('estimator', 'max_gap'))
+
+
+def check_relations(built: dict[str, dict[str, Any]]) -> None:
+    """
+    Relations between parameter groups, or between nodes, that no one dataclass can check.
+
+    ``built`` maps node -> group -> dataclass (schema and shell groups); a relation whose
+    nodes or groups are absent is skipped (a graph with a real driver has no plant).
+
+    - torque limits within the physical ``effort_limit`` that every node applies to
+      efforts and torque commands (beyond it a command or a joint state is rejected);
+    - node-shell timeouts longer than one control period;
+    - the initial error: |q(0) - y_d(0)| < rho(0), with q(0) the plant's
+      ``initial_link_angle``, y_d(0) the trajectory at t = 0 and rho(0) the controller's
+      performance function at t = 0 (Eq.(25) is undefined outside the bound: the
+      prescribed-performance law assumes the error starts inside it). Skipped for the PD
+      baseline, which has no bound.
+
+    Raises
+    ------
+    ParamsError
+        Naming the parameters, their values and the rule.
+
+    """
+    for node, group in (('controller', 'controller'), ('plant', 'plant')):
+        groups = built.get(node, {})
+        if group in groups and 'loop' in groups:
+            limit, effort = groups[group].torque_limit, groups['loop'].effort_limit
+            if limit > effort:
+                raise ParamsError(f'{node}: torque_limit = {limit!r}: must be <= effort_limit '
+                                  f'= {effort!r} (commands beyond effort_limit are rejected '
+                                  'as physically impossible)')
+    for node, name in _PERIOD_TIMEOUTS:
+        groups = built.get(node, {})
+        shell, loop = groups.get('shell'), groups.get('loop')
+        if shell is None or loop is None or not hasattr(shell, name):
+            continue
+        value, period = getattr(shell, name), 1.0 / loop.rate_hz
+        if not value > period:
+            raise ParamsError(f'{node}: {name} = {value!r}: must be longer than one control '
+                              f'period 1/rate_hz = {period:g} s')
+    if not {'plant', 'trajectory', 'controller'} <= built.keys():
+        return
+    ctl = built['controller']
+    if ctl['controller'].method != 'ppc':
+        return
+    q0 = built['plant']['plant'].initial_link_angle
+    yd0 = Trajectory(built['trajectory']['trajectory']).evaluate(0.0)[0]
+    rho0 = make_performance(ctl['performance']).evaluate(0.0)[0]
+    if not abs(q0 - yd0) < rho0:
+        raise ParamsError(
+            f'initial error |q(0) - y_d(0)| = |{q0!r} - {yd0!r}| = {abs(q0 - yd0):.6g} rad '
+            f'(plant.initial_link_angle, trajectory at t = 0): must be < rho(0) = {rho0:.6g} '
+            'rad (controller.performance.initial_bound): the error must start inside the '
+            'prescribed bound')
 
 
 def namespace_warnings(files: Iterable[str | Path], namespace: str,

@@ -66,6 +66,20 @@ class LoopParams:
     effort_limit: float = param(1.0e5, 'joint_states: |effort| above this is rejected, N m',
                                 low=0.0, open_low=True)
 
+    def __post_init__(self) -> None:
+        for name in ('link_joint', 'motor_joint'):
+            if not getattr(self, name):
+                raise ParamsError(f"{name} = '': must name a joint")
+        if self.link_joint == self.motor_joint:
+            # Every JointState would name the one joint twice and be rejected.
+            raise ParamsError(f'motor_joint = {self.motor_joint!r}: must differ from '
+                              f'link_joint = {self.link_joint!r}')
+        period = 1.0 / self.rate_hz
+        if not self.stamp_max_age > period:
+            # Shorter, a sample is too old before the next period can use it.
+            raise ParamsError(f'stamp_max_age = {self.stamp_max_age}: must be longer than one '
+                              f'period 1/rate_hz = {period:g} s')
+
 
 def _plant_groups() -> dict[str, tuple[str, type]]:
     # fj_sim depends on fj_control, not the reverse: import here, when a schema is asked for.
