@@ -1,5 +1,5 @@
 """
-Vectorised CDR decoding of ``std_msgs/msg/Float64`` and ``sensor_msgs/msg/JointState``.
+Vectorised CDR decoding: Float64, JointState and the telemetry types (loop timing, diagnostics).
 
 mcap_ros2's dynamic decoder builds one Python object per message (about 10 us each for a
 JointState); an analysis needs columns. When every message of a topic has the same byte
@@ -231,3 +231,184 @@ def _decode_each(raw: RawTopic, joints: tuple[str, ...]) -> JointStates:
                 if col is not None and col < count:
                     out[i, j] = values[col]
     return JointStates(joints, stamp, *fields, positional=not any_named)
+
+
+# -- telemetry: std_msgs/msg/Float64MultiArray and diagnostic_msgs/msg/DiagnosticArray -------
+
+class _Cursor:
+    """Sequential CDR reader (alignment relative to the end of the encapsulation header)."""
+
+    def __init__(self, data: bytes, topic: str, what: str) -> None:
+        self.data, self.topic, self.what = data, topic, what
+        self.order = _endianness(data, topic)
+        self.p = 4
+
+    def align(self, n: int) -> None:
+        self.p += (-(self.p - 4)) % n
+
+    def u32(self) -> int:
+        self.align(4)
+        (value,) = struct.unpack_from(f'{self.order}I', self.data, self.p)
+        self.p += 4
+        return value
+
+    def i32(self) -> int:
+        self.align(4)
+        (value,) = struct.unpack_from(f'{self.order}i', self.data, self.p)
+        self.p += 4
+        return value
+
+    def u8(self) -> int:
+        value = self.data[self.p]
+        self.p += 1
+        return value
+
+    def string(self) -> str:
+        n = self.u32()
+        if self.p + n > len(self.data):
+            raise struct.error('string runs past the end of the message')
+        text = bytes(self.data[self.p:self.p + max(n - 1, 0)]).decode('utf-8', 'replace')
+        self.p += n
+        return text
+
+
+@dataclass(frozen=True)
+class TimingBatches:
+    """
+    A loop_timing topic's batches, concatenated.
+
+    Attributes
+    ----------
+    columns
+        Column names (``dim[1].label`` split at commas).
+    rows
+        ``(total rows, len(columns))`` float array, batches in log-time order.
+    batches
+        Messages used.
+    skipped
+        Messages left out: columns other than the first message's, or a layout whose sizes
+        do not match the data.
+
+    """
+
+    columns: tuple[str, ...]
+    rows: np.ndarray
+    batches: int
+    skipped: int = 0
+
+    def column(self, name: str) -> np.ndarray:
+        """Values of one column (empty if there is no such column)."""
+        if name not in self.columns:
+            return np.empty(0)
+        return self.rows[:, self.columns.index(name)]
+
+
+def _multiarray_layout(data: bytes, topic: str) -> tuple[str, int, int, int, int]:
+    """(label of dim[1], rows, columns, byte offset of data, element count) of one batch."""
+    c = _Cursor(data, topic, 'Float64MultiArray')
+    try:
+        dims = []
+        for _ in range(c.u32()):
+            label = c.string()
+            size = c.u32()
+            c.u32()  # stride: implied by the row-major contract
+            dims.append((label, size))
+        c.u32()  # data_offset
+        count = c.u32()
+        if count:
+            c.align(8)
+        start = c.p
+    except (struct.error, IndexError) as exc:
+        raise DecodeError(f'topic {topic!r}: a message is not a CDR Float64MultiArray: '
+                          f'{exc}') from None
+    if start + 8 * count > len(data):
+        raise DecodeError(f'topic {topic!r}: a Float64MultiArray is cut short')
+    if len(dims) != 2:
+        raise DecodeError(f'topic {topic!r}: a loop_timing batch has {len(dims)} dimensions, '
+                          'not 2 (sample, columns)')
+    return dims[1][0], dims[0][1], dims[1][1], start, count
+
+
+def decode_timing(raw: RawTopic) -> TimingBatches:
+    """
+    Decode a ``<node>/loop_timing`` topic: every batch's rows, concatenated.
+
+    When every message has the same size and layout (batches of equal length), the data are
+    read as one numpy view of the byte rows; otherwise batch by batch.
+
+    Raises
+    ------
+    DecodeError
+        If a message is not a two-dimensional CDR Float64MultiArray.
+
+    """
+    if raw.count == 0:
+        return TimingBatches((), np.empty((0, 0)), 0)
+    rows = raw.rows
+    if rows is not None:
+        label, n, m, start, count = _multiarray_layout(rows[0].tobytes(), raw.name)
+        head = rows[:, :start]
+        if n * m == count and (head == head[0]).all():
+            order = _endianness(rows[0, :4].tobytes(), raw.name)
+            values = np.ascontiguousarray(rows[:, start:start + 8 * count]).view(f'{order}f8')
+            return TimingBatches(tuple(label.split(',')), values.reshape(-1, m).astype(float),
+                                 raw.count)
+    columns: tuple[str, ...] | None = None
+    blocks, skipped = [], 0
+    for data in raw.data():
+        label, n, m, start, count = _multiarray_layout(data, raw.name)
+        names = tuple(label.split(','))
+        if columns is None:
+            columns = names
+        if names != columns or n * m != count:
+            skipped += 1
+            continue
+        order = _endianness(data, raw.name)
+        blocks.append(np.frombuffer(data, f'{order}f8', count, start).reshape(n, m))
+    width = len(columns or ())
+    table = np.concatenate(blocks).astype(float) if blocks else np.empty((0, width))
+    return TimingBatches(columns or (), table, len(blocks), skipped)
+
+
+@dataclass(frozen=True)
+class DiagnosticStatus:
+    """One ``diagnostic_msgs/msg/DiagnosticStatus`` and the header stamp of its array."""
+
+    stamp_ns: int
+    level: int
+    name: str
+    message: str
+    hardware_id: str
+    values: dict[str, str]
+
+
+def decode_diagnostics(raw: RawTopic) -> list[DiagnosticStatus]:
+    """
+    Every status of a ``diagnostic_msgs/msg/DiagnosticArray`` topic, in log-time order.
+
+    Raises
+    ------
+    DecodeError
+        If a message is not a CDR DiagnosticArray.
+
+    """
+    out: list[DiagnosticStatus] = []
+    for data in raw.data():
+        c = _Cursor(data, raw.name, 'DiagnosticArray')
+        try:
+            sec = c.i32()
+            nanosec = c.u32()
+            c.string()  # frame_id
+            stamp = sec * 1_000_000_000 + nanosec
+            for _ in range(c.u32()):
+                level = c.u8()
+                name, message, hardware_id = c.string(), c.string(), c.string()
+                values = {}
+                for _ in range(c.u32()):
+                    key = c.string()
+                    values[key] = c.string()
+                out.append(DiagnosticStatus(stamp, level, name, message, hardware_id, values))
+        except (struct.error, IndexError) as exc:
+            raise DecodeError(f'topic {raw.name!r}: a message is not a CDR DiagnosticArray: '
+                              f'{exc}') from None
+    return out

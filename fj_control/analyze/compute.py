@@ -6,12 +6,16 @@ receive time) minus the log time of the first ``tracking_error`` message, i.e. t
 controller's first output. ``tracking_error``, ``performance_bound`` and ``torque_command``
 are published together every period; each ``tracking_error`` sample is paired with the
 ``performance_bound`` and ``torque_command`` messages nearest to it in log time, within half a
-control period (unpaired samples are left out and counted). ``Float64`` has no header, so log
-time is the only clock these three share. The estimator errors pair ``disturbance_estimate``
-with ``disturbance_true`` by header stamp (both carry the stamp of the joint state they
-belong to), on t = stamp minus the stamp of the last joint state logged at or before the
-first ``tracking_error``. A simulated bag (``fj-simulate --bag``) logs every message at its
-step time t_k, so its t is the simulator's.
+control period (unpaired samples are left out and counted). In a lockstep bag the log time is
+the ``/clock`` in force when the recorder received the message, which can be a step off
+either way, so there the k-th messages of the three topics are paired (when their counts
+agree) and, when ``/clock`` has one evenly spaced step per sample, t is the step grid.
+``Float64`` has no header, so log time (or order) is all these three share. The estimator
+errors pair ``disturbance_estimate`` with ``disturbance_true`` by header stamp (both carry
+the stamp of the joint state they belong to), on t = stamp minus the stamp of the last
+joint state logged at or before the first ``tracking_error``. A simulated bag
+(``fj-simulate --bag``) logs every message at its step time t_k, so its t is the
+simulator's.
 
 Parameters come from the bag's ``parameters/controller`` metadata record (written by
 ``fj-simulate``; the recorder writes ``parameters/<namespace>/controller``, see
@@ -31,9 +35,16 @@ from typing import Any
 
 import numpy as np
 
-from fj_control.analyze.cdr import decode_float64, decode_joint_states, JointStates
+from fj_control.analyze.cdr import (
+    decode_diagnostics,
+    decode_float64,
+    decode_joint_states,
+    decode_timing,
+    JointStates,
+)
 from fj_control.analyze.load import RawTopic, read_topics
 from fj_control.bag import BagSummary, open_bag
+from fj_control.loop_metrics import loop_timing_statistics
 from fj_control.metrics import (
     compute_metrics,
     estimator_metrics,
@@ -44,20 +55,28 @@ from fj_control.metrics import (
     saturation_metrics,
     state_latencies,
 )
-from fj_control.topics import TOPICS
+from fj_control.topics import TIMED_NODES, TOPICS
 
 REQUIRED = ('tracking_error', 'performance_bound', 'torque_command')
 SIGNAL_TOPICS = REQUIRED + ('joint_states', 'reference', 'disturbance_estimate',
                             'disturbance_true')
+TIMING_TOPICS = tuple(f'{node}/loop_timing' for node in TIMED_NODES)
+DIAGNOSTICS_TOPIC = '/diagnostics'
+TELEMETRY_TOPICS = TIMING_TOPICS + (DIAGNOSTICS_TOPIC,)
+OFFLINE = 'no loop telemetry offline (fj-simulate)'
 OPTIONAL = {'disturbance_true': 'published by the simulated plant only',
-            '/clock': 'published in lockstep runs only'}
+            '/clock': 'published in lockstep runs only',
+            **{name: OFFLINE for name in TELEMETRY_TOPICS}}
+#: Diagnostics counters shown in the report (all values are in analysis.json).
+KEY_COUNTERS = ('rate_hz', 'period_p99_ms', 'input_age_p99_ms', 'fault')
 DEFAULT_SETTLING_TIME = 0.5
 DEFAULT_JOINTS = ('fj_link', 'fj_motor')
 CONTROLLER_RECORD = 'parameters/controller'
 TIME_BASE = ('t = log time minus the log time of the first tracking_error message; '
              'tracking_error, performance_bound and torque_command paired by nearest log time '
-             '(within half a control period); estimator errors on disturbance_estimate and '
-             'disturbance_true paired by header stamp')
+             '(within half a control period; lockstep: by order, t on the step grid); '
+             'estimator errors on disturbance_estimate and disturbance_true paired by header '
+             'stamp')
 
 
 class AnalysisError(Exception):
@@ -309,15 +328,18 @@ def analyze_bag(path: Path | str, *, label: str | None = None, namespace: str | 
         records = {m.name: m.data for m in reader.metadata()}
         topics = resolve_topics(summary.topics, namespace)
         _check_required(path, summary, topics)
-        signal_topics = [topics[n] for n in SIGNAL_TOPICS if n in topics]
+        signal_topics = [topics[n] for n in SIGNAL_TOPICS + TELEMETRY_TOPICS if n in topics]
         others = [t for t in summary.topics if t not in signal_topics]
         raw = read_topics(reader, signal_topics + others, times_only=others,
                           progress=progress, fast=fast)
     settings = _settings(records, {'settling_time': settling_time,
                                    'torque_limit': torque_limit, 'rate_hz': rate_hz}, notes,
                          namespace)
-    results, series = _analyze(raw, topics, summary, settings, notes)
     fj_record = records.get('fj', {})
+    clock_mode = fj_record.get('clock_mode')
+    results, series = _analyze(raw, topics, summary, settings, notes, clock_mode)
+    results.update(telemetry(raw, topics, records, settings['rate_hz'], clock_mode, notes,
+                             namespace))
     results = {
         'label': label or default_label(path),
         'bag': str(path),
@@ -349,7 +371,7 @@ def _check_required(path: Path, summary: BagSummary, topics: Mapping[str, str]) 
 
 
 def _analyze(raw: Mapping[str, RawTopic], topics: Mapping[str, str], summary: BagSummary,
-             settings: dict[str, Any], notes: list[str]
+             settings: dict[str, Any], notes: list[str], clock_mode: str | None = None
              ) -> tuple[dict[str, Any], dict[str, Any]]:
     te_raw = raw[topics['tracking_error']]
     rho_raw = raw[topics['performance_bound']]
@@ -366,8 +388,20 @@ def _analyze(raw: Mapping[str, RawTopic], topics: Mapping[str, str], summary: Ba
 
     # tracking_error, performance_bound, torque_command: one sample per controller period.
     error = decode_float64(te_raw)
-    i_rho = match_nearest(te_raw.log_ns, rho_raw.log_ns, period_ns // 2)
-    i_tau = match_nearest(te_raw.log_ns, tau_raw.log_ns, period_ns // 2)
+    n = te_raw.count
+    on_grid = False
+    if clock_mode == 'lockstep' and n == rho_raw.count == tau_raw.count:
+        # Lockstep: one message of each per step, in publication order; their log times
+        # (the /clock in force at reception) can be a step off, so pair by index, and take
+        # the step grid as time when there was one /clock per sample, evenly spaced (no
+        # repeated or skipped steps).
+        i_rho = i_tau = np.arange(n)
+        clock = raw.get(topics.get('/clock', ''))
+        on_grid = (clock is not None and clock.count == n
+                   and bool(np.all(np.diff(clock.log_ns) == period_ns)))
+    else:
+        i_rho = match_nearest(te_raw.log_ns, rho_raw.log_ns, period_ns // 2)
+        i_tau = match_nearest(te_raw.log_ns, tau_raw.log_ns, period_ns // 2)
     paired = (i_rho >= 0) & (i_tau >= 0)
     if not paired.any():
         raise AnalysisError('no tracking_error message has a performance_bound and a '
@@ -376,7 +410,14 @@ def _analyze(raw: Mapping[str, RawTopic], topics: Mapping[str, str], summary: Ba
         notes.append(f'{int(np.count_nonzero(~paired))} tracking_error samples have no '
                      'performance_bound or torque_command within half a period and were '
                      'left out')
-    time = _seconds(te_raw.log_ns[paired], t0)
+    time = (np.arange(n) * period_ns * 1e-9 if on_grid
+            else _seconds(te_raw.log_ns[paired], t0))
+    if clock_mode == 'lockstep':
+        notes.append('lockstep: tracking_error, performance_bound and torque_command paired '
+                     'by order' + (', t on the step grid' if on_grid else '')
+                     if n == rho_raw.count == tau_raw.count else
+                     'lockstep: tracking_error, performance_bound and torque_command counts '
+                     'differ; paired by nearest log time')
     error = error[paired]
     bound = decode_float64(rho_raw)[i_rho[paired]]
     torque = decode_float64(tau_raw)[i_tau[paired]]
@@ -523,3 +564,57 @@ def _clean(value: Any) -> Any:
         return None
     return value
 
+
+
+def telemetry(raw: Mapping[str, RawTopic], topics: Mapping[str, str],
+              records: Mapping[str, Mapping[str, str]], rate_hz: float | None,
+              clock_mode: str | None, notes: list[str], namespace: str | None = None
+              ) -> dict[str, Any]:
+    """
+    Loop timing per node (from ``<node>/loop_timing``) and the last diagnostics per node.
+
+    The nominal period of a node is 1 / its own ``rate_hz`` parameter in the bag, else
+    1 / ``rate_hz`` (the analysis' control rate). In lockstep the periods are wall-clock
+    time per step while the nominal period is simulated time: no lateness is reported there.
+
+    Returns
+    -------
+    dict
+        ``loop_timing``: node -> ``topic``, ``columns``, ``batches``, ``skipped_batches`` and
+        the keys of :func:`fj_control.loop_metrics.loop_timing_statistics`;
+        ``diagnostics``: status name -> ``level``, ``message``, ``hardware_id``, ``values``
+        (of the last status), ``stamp`` (s), ``statuses`` (how many), ``worst_level``.
+
+    """
+    timing: dict[str, Any] = {}
+    for contract in TIMING_TOPICS:
+        if contract not in topics or not raw[topics[contract]].count:
+            continue
+        node = contract.split('/', 1)[0]
+        batches = decode_timing(raw[topics[contract]])
+        _, params = node_record(records, node, namespace)
+        rate = _number(params.get('rate_hz')) or rate_hz
+        nominal = 1.0 / rate if rate and clock_mode != 'lockstep' else None
+        stats = loop_timing_statistics({c: batches.column(c) for c in batches.columns},
+                                       nominal)
+        timing[node] = {'topic': topics[contract], 'columns': list(batches.columns),
+                        'batches': batches.batches, 'skipped_batches': batches.skipped,
+                        **stats}
+        if batches.skipped:
+            notes.append(f'{topics[contract]}: {batches.skipped} batches with other columns '
+                         'or inconsistent sizes left out')
+    if not timing:
+        notes.append('no loop_timing telemetry (offline bags, and recordings older than the '
+                     'telemetry, have none): no per-node loop timing')
+    elif clock_mode == 'lockstep':
+        notes.append('lockstep: loop_timing periods are wall-clock time per step; no late '
+                     'share against the (simulated) nominal period')
+    diagnostics: dict[str, Any] = {}
+    if DIAGNOSTICS_TOPIC in topics and raw[topics[DIAGNOSTICS_TOPIC]].count:
+        for status in decode_diagnostics(raw[topics[DIAGNOSTICS_TOPIC]]):
+            entry = diagnostics.setdefault(status.name, {'statuses': 0, 'worst_level': 0})
+            entry.update(level=status.level, message=status.message,
+                         hardware_id=status.hardware_id, values=status.values,
+                         stamp=status.stamp_ns * 1e-9, statuses=entry['statuses'] + 1,
+                         worst_level=max(entry['worst_level'], status.level))
+    return _clean({'loop_timing': timing, 'diagnostics': diagnostics})

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 import fj_control
-from fj_control.analyze.compute import BagAnalysis
+from fj_control.analyze.compute import BagAnalysis, KEY_COUNTERS
 
 # (row title, section, key) of the comparison table.
 COMPARISON: tuple[tuple[str, str, str], ...] = (
@@ -39,7 +39,10 @@ COMPARISON: tuple[tuple[str, str, str], ...] = (
     ('joint_states rate [Hz]', 'loop_health', 'joint_states_rate'),
     ('latency p99 [ms]', 'loop_health', 'latency_p99_ms'),
     ('gaps (all topics)', 'loop_health', 'total_gaps'),
+    ('controller periods late (> 1.2x nominal)', 'loop_timing', 'controller.late_share'),
+    ('controller latency p99 (telemetry) [ms]', 'loop_timing', 'controller.latency_p99'),
 )
+LEVELS = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}
 _MAX_POINTS = 20_000
 
 
@@ -72,6 +75,10 @@ def _lookup(results: dict[str, Any], section: str, key: str) -> Any:
             return None if lat.get('latency_p99') is None else 1e3 * lat['latency_p99']
         if key == 'total_gaps':
             return sum(t['gaps'] for t in health['topics'].values())
+    if section == 'loop_timing':
+        node, figure = key.split('.', 1)
+        value = results.get('loop_timing', {}).get(node, {}).get(figure)
+        return 1e3 * value if value is not None and figure.startswith('latency') else value
     return results[section].get(key)
 
 
@@ -370,9 +377,56 @@ def bag_section(a: BagAnalysis, files: dict[str, str], level: int = 2) -> list[s
     if lh['absent_topics']:
         lines.append('Absent topics of the contract: ' + ', '.join(
             f'`{n}` ({why})' for n, why in lh['absent_topics'].items()) + '.')
+    lines += _telemetry_lines(r, h)
     lines += ['', f'{h}# Plots', '']
     lines += [f'![{kind}]({name})' for kind, name in files.items()]
     return lines + ['']
+
+
+def _triple(stats: dict[str, Any], prefix: str) -> str:
+    if not stats.get(f'{prefix}_samples', stats.get('periods')):
+        return '-'
+    return ' / '.join(_ms(stats.get(f'{prefix}_{k}')) for k in ('p50', 'p99', 'max'))
+
+
+def _share(value: float | None) -> str:
+    return '-' if value is None else f'{100.0 * value:.3g} %'
+
+
+def _telemetry_lines(r: dict[str, Any], h: str) -> list[str]:
+    """Loop timing per node (loop_timing telemetry) and the last diagnostics per node."""
+    lines: list[str] = []
+    timing = r.get('loop_timing') or {}
+    if timing:
+        lines += ['', f'{h}# Loop timing (telemetry)', '',
+                  "From each node's `loop_timing`: period = steady-clock time between "
+                  "periods; late = period > 1.2 x nominal (1 / the node's rate_hz); input "
+                  'age = period start minus the stamp of the input used; latency = joint-state '
+                  'stamp to torque_command publish (controller).', '']
+        rows = [(f'`{node}`', t['periods'], t['rate_hz'], _triple(t, 'period'),
+                 '-' if t['late_periods'] is None else
+                 f'{t["late_periods"]} ({_share(t["late_share"])})',
+                 _triple(t, 'input_age'), _triple(t, 'latency'))
+                for node, t in timing.items()]
+        lines += _table(('node', 'periods', 'rate [Hz]', 'period p50 / p99 / max [ms]',
+                         'late', 'input age p50 / p99 / max [ms]',
+                         'latency p50 / p99 / max [ms]'), rows)
+    diagnostics = r.get('diagnostics') or {}
+    if diagnostics:
+        lines += ['', f'{h}# Diagnostics (last status per node)', '']
+        rows = []
+        for name, d in diagnostics.items():
+            values = d.get('values') or {}
+            shown = [f'{k} {values[k]}' for k in KEY_COUNTERS if k in values]
+            shown += [f'{k} {v}' for k, v in values.items()
+                      if k.startswith('rejected_') and v not in ('0', '')]
+            rows.append((f'`{name}`', LEVELS.get(d['level'], str(d['level'])),
+                         d['message'] or '-', LEVELS.get(d['worst_level'],
+                                                         str(d['worst_level'])),
+                         d['statuses'], ', '.join(shown) or '-'))
+        lines += _table(('node', 'level', 'message', 'worst level', 'statuses',
+                         'counters (nonzero rejections)'), rows)
+    return lines
 
 
 def write_outputs(analyses: Sequence[BagAnalysis], out: Path | str, *,
