@@ -384,7 +384,7 @@ def bag_section(a: BagAnalysis, files: dict[str, str], level: int = 2) -> list[s
 
 
 def _triple(stats: dict[str, Any], prefix: str) -> str:
-    if not stats.get(f'{prefix}_samples', stats.get('periods')):
+    if not stats.get('periods' if prefix == 'period' else f'{prefix}_samples'):
         return '-'
     return ' / '.join(_ms(stats.get(f'{prefix}_{k}')) for k in ('p50', 'p99', 'max'))
 

@@ -25,6 +25,11 @@ everything the nodes published and is finished cleanly. ``--analyze`` then runs
 Every node gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the caller's ROS_DOMAIN_ID (as
 set by scripts/env.sh), or one derived from this process's id.
 
+CPU: each node is reaped with ``os.wait4``, whose rusage gives its CPU time (user + system,
+all threads). At the end fj-run prints a table (node, CPU s, wall s, cores = CPU / the
+node's wall time) and writes it as JSON to ``--cpu-json PATH``, by default
+``DIR/cpu.json`` next to the bag's files when recording (``fj-bench`` reads it).
+
 Examples::
 
     fj-run config/default.yaml --duration 10 --analyze
@@ -35,7 +40,9 @@ Examples::
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+import json
 import os
 from pathlib import Path
 import shutil
@@ -95,8 +102,61 @@ def child_environment(base: dict[str, str] | None = None) -> dict[str, str]:
     return env
 
 
+@dataclass(frozen=True)
+class CpuUsage:
+    """CPU time of one process, from its rusage at exit."""
+
+    user_s: float
+    sys_s: float
+    wall_s: float
+
+    @property
+    def cpu_s(self) -> float:
+        """User + system time, s."""
+        return self.user_s + self.sys_s
+
+    @property
+    def cores(self) -> float | None:
+        """CPU time per wall-clock time: the cores the process kept busy on average."""
+        return self.cpu_s / self.wall_s if self.wall_s > 0 else None
+
+
+def cpu_report(usage: Mapping[str, CpuUsage], wall_s: float) -> dict:
+    """
+    Build the CPU table as JSON: per node, and the total over the nodes.
+
+    Parameters
+    ----------
+    usage
+        Node name -> its CPU usage (nodes not reaped are absent).
+    wall_s
+        Wall time of the whole run, s (the total's cores are CPU over this).
+
+    """
+    nodes = {name: {**asdict(u), 'cpu_s': u.cpu_s, 'cores': u.cores}
+             for name, u in usage.items()}
+    total = sum(u.cpu_s for u in usage.values())
+    return {'wall_s': wall_s, 'nodes': nodes,
+            'total': {'cpu_s': total, 'cores': total / wall_s if wall_s > 0 else None}}
+
+
+def format_cpu_table(report: Mapping) -> list[str]:
+    """Lines of the table printed at the end of a run (from :func:`cpu_report`)."""
+    def cores(value: float | None) -> str:
+        return '-' if value is None else f'{value:.3f}'
+
+    lines = [f'{"node":<12} {"CPU s":>9} {"wall s":>9} {"cores":>7}']
+    for name, n in report['nodes'].items():
+        lines.append(f'{name:<12} {n["cpu_s"]:>9.2f} {n["wall_s"]:>9.2f} '
+                     f'{cores(n["cores"]):>7}')
+    total = report['total']
+    lines.append(f'{"total":<12} {total["cpu_s"]:>9.2f} {report["wall_s"]:>9.2f} '
+                 f'{cores(total["cores"]):>7}')
+    return lines
+
+
 class Runner:
-    """The processes of one run: start, stream, stop."""
+    """The processes of one run: start, stream, stop (children reaped with their rusage)."""
 
     def __init__(self, launches: Sequence[NodeLaunch], env: dict[str, str],
                  grace: float = DEFAULT_GRACE_S, out=None):
@@ -110,6 +170,10 @@ class Runner:
         self.stop_requested = threading.Event()
         self.stopping = False
         self.tmpdir: tempfile.TemporaryDirectory | None = None
+        self.started: dict[str, float] = {}
+        self.usage: dict[str, CpuUsage] = {}
+        self.start_time: float | None = None
+        self.end_time: float | None = None
 
     def say(self, name: str, line: str) -> None:
         """Write one prefixed line."""
@@ -122,9 +186,43 @@ class Runner:
             self.say(name, raw.decode(errors='replace').rstrip('\n'))
         stream.close()
 
+    def poll(self, name: str) -> int | None:
+        """
+        Return the node's exit code, or None while it runs; reap it with its rusage.
+
+        ``os.wait4`` instead of ``Popen.poll``: the rusage of a child is only available to
+        the call that reaps it. Popen then sees the return code set and never waits itself.
+        """
+        proc = self.procs[name]
+        if proc.returncode is not None:
+            return proc.returncode
+        try:
+            pid, status, rusage = os.wait4(proc.pid, os.WNOHANG)
+        except ChildProcessError:  # reaped elsewhere: no rusage to be had
+            return proc.poll()
+        if pid == 0:
+            return None
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        self.usage[name] = CpuUsage(rusage.ru_utime, rusage.ru_stime,
+                                    time.monotonic() - self.started[name])
+        self.end_time = time.monotonic()
+        return proc.returncode
+
+    def _wait_for(self, names: Sequence[str], timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while any(self.poll(n) is None for n in names) and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def cpu(self) -> dict:
+        """Return the CPU report of the nodes reaped so far (see :func:`cpu_report`)."""
+        start = self.start_time if self.start_time is not None else time.monotonic()
+        end = self.end_time if self.end_time is not None else time.monotonic()
+        return cpu_report(self.usage, end - start)
+
     def start(self) -> None:
         """Start every node (in graph order)."""
         self.tmpdir = tempfile.TemporaryDirectory(prefix='fj-run-')
+        self.start_time = time.monotonic()
         for launch in self.launches:
             text = launch.overrides_file_text()
             path = None
@@ -139,6 +237,7 @@ class Runner:
                                     stderr=subprocess.STDOUT, env=self.env,
                                     start_new_session=True)
             self.procs[launch.name] = proc
+            self.started[launch.name] = time.monotonic()
             t = threading.Thread(target=self._pump, args=(launch.name, proc.stdout),
                                  daemon=True)
             t.start()
@@ -151,7 +250,7 @@ class Runner:
             if self.stop_requested.wait(0.05):
                 return 'stop requested'
             for name, proc in self.procs.items():
-                if proc.poll() is not None:
+                if self.poll(name) is not None:
                     return f'{name} exited with {proc.returncode}'
             if duration is not None and time.monotonic() - start >= duration:
                 return f'duration {duration:g} s elapsed'
@@ -162,7 +261,7 @@ class Runner:
         for sig, grace in ((signal.SIGINT, self.grace), (signal.SIGTERM, TERM_GRACE_S),
                            (signal.SIGKILL, TERM_GRACE_S)):
             running = [(n, p) for n, p in self.procs.items()
-                       if p.poll() is None and n not in exclude]
+                       if self.poll(n) is None and n not in exclude]
             if not running:
                 break
             if sig != signal.SIGINT:
@@ -173,12 +272,7 @@ class Runner:
                     proc.send_signal(sig)
                 except ProcessLookupError:
                     pass
-            deadline = time.monotonic() + grace
-            for _, proc in running:
-                try:
-                    proc.wait(max(0.0, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
+            self._wait_for([n for n, _ in running], grace)
         if exclude:
             return
         for t in self.threads:
@@ -190,8 +284,8 @@ class Runner:
     def exit_code(self) -> int:
         """0 if every node exited with 0, else 1 (and a line per failed node)."""
         code = 0
-        for name, proc in self.procs.items():
-            rc = proc.poll()
+        for name in self.procs:
+            rc = self.poll(name)
             if rc != 0:
                 code = 1
                 what = (f'killed by {signal.Signals(-rc).name}' if rc is not None and rc < 0
@@ -217,6 +311,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument('--no-record', action='store_true', help='do not start the recorder')
     p.add_argument('--analyze', action='store_true',
                    help='after the run, analyse the bag into DIR/analysis (fj-analyze)')
+    p.add_argument('--cpu-json', type=Path, metavar='PATH', default=None,
+                   help='write the CPU table as JSON here (default: DIR/cpu.json when '
+                   'recording)')
     p.add_argument('--grace', type=float, default=DEFAULT_GRACE_S,
                    help=f'seconds a node gets to stop after SIGINT (default {DEFAULT_GRACE_S})')
     args = p.parse_args(argv)
@@ -268,6 +365,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         for s, handler in old.items():
             signal.signal(s, handler)
     code = runner.exit_code()
+    report = runner.cpu()
+    for line in format_cpu_table(report):
+        runner.say('fj-run', line)
+    cpu_json = args.cpu_json or (record / 'cpu.json' if record is not None else None)
+    if cpu_json is not None:
+        try:
+            cpu_json.parent.mkdir(parents=True, exist_ok=True)
+            cpu_json.write_text(json.dumps(report, indent=2) + '\n')
+            runner.say('fj-run', f'CPU: {cpu_json}')
+        except OSError as exc:
+            runner.say('fj-run', f'cannot write {cpu_json}: {exc}')
     if record is not None:
         runner.say('fj-run', f'bag: {record}')
         if args.analyze:
