@@ -7,25 +7,129 @@ Sections (``fj-bench [SECTION ...]``, default all that need no DDS: core offline
   control law), median and p99 over 10,000 periods of recorded inputs, for the default and
   the literal paper configuration;
 - ``offline``: wall time and real-time factor of a 10 s offline run of the default;
-- ``analysis``: seconds to analyse a 60 s simulated bag with fj-analyze;
-- ``graph``, ``lockstep``, ``recorder``: the node graph (see README, "Performance"); these
-  start DDS processes and take minutes.
+- ``analysis``: seconds to analyse a 60 s simulated bag (``fj-simulate --bag``, then the
+  ``fj-analyze`` command with plots; median of 3);
+- ``graph``: the free-running graph at 1 kHz (plant, estimator, controller, trajectory,
+  recorder) through ``fj-run config/default.yaml --duration S`` (``--graph-duration``,
+  30 s), once per executor (``-p '*.executor:=events|single_threaded'``), side by side:
+  achieved rate and period p50/p99/max per node and the controller's state-to-command
+  latency and late share (from the bag's ``loop_timing``, via fj-analyze), CPU per node and
+  in total (fj-run's ``cpu.json``), recorded messages lost (the recorder's ``recording``
+  record: sequence gaps and received-but-not-written), tracking metrics as a ratio to
+  ``fj-simulate`` of the same config over the same controlled time;
+- ``lockstep``: steps per second of ``fj-run --lockstep --duration S`` (``--lockstep-duration``,
+  5 s), recorded (the plant's loop_timing rate);
+- ``recorder``: the highest message rate the recorder sustains with zero loss: a load
+  publisher (:mod:`fj_control.cli.bench_publisher`) on 8 topics at increasing rates.
 
-Run it on an otherwise idle machine: the figures are wall-clock times.
+Every DDS process is started with the environment of ``scripts/env.sh``, set here
+(localhost discovery, Fast DDS, a ``ROS_DOMAIN_ID`` of this bench's own: ``FJ_DOMAIN_ID`` or
+one derived from its process id), whatever the caller's shell has. ``--json PATH`` writes the
+figures as JSON. Run it on an otherwise idle machine: the figures are wall-clock times.
 """
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+import itertools
+import json
+import os
+from pathlib import Path
 import platform
+import select
+import signal
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
+from typing import Any
+
+import yaml
 
 from fj_control.resources import config_dir
 
-SECTIONS: dict[str, Callable[[argparse.Namespace], list[tuple[str, str]]]] = {}
+EXECUTORS = ('events', 'single_threaded')
+TIMED = ('plant', 'estimator', 'controller', 'trajectory')
+GRAPH_NODES = (*TIMED, 'recorder')
+RECORDER_TOPICS = 8
+RECORDER_RATES = (5_000.0, 10_000.0, 20_000.0, 30_000.0, 40_000.0)
+
+
+@dataclass(frozen=True)
+class Figure:
+    """
+    One measured figure.
+
+    Attributes
+    ----------
+    section, name
+        Where it comes from and what it is (with its unit).
+    value
+        The measurement (a number, a ``p50 / p99 / max`` text, or None if not measured).
+    target
+        The target as text (``'<= 1'``), or ``''`` for a figure without one.
+    ok
+        Whether the target is met (None: no target, or not measured).
+
+    """
+
+    section: str
+    name: str
+    value: Any
+    target: str = ''
+    ok: bool | None = None
+
+
+def check(value: float | None, op: str, limit: float) -> bool | None:
+    """``value op limit`` for ``op`` in ``<=``, ``>=``, ``==``; None when not measured."""
+    if value is None:
+        return None
+    return {'<=': value <= limit, '>=': value >= limit, '==': value == limit}[op]
+
+
+def figure(section: str, name: str, value: float | None, op: str = '',
+           limit: float | None = None, shown: str | None = None) -> Figure:
+    """Make a figure with an optional target ``op limit`` (``shown``: the value as text)."""
+    target = f'{op} {limit:g}' if op and limit is not None else ''
+    ok = check(value, op, limit) if target else None
+    return Figure(section, name, shown if shown is not None else value, target, ok)
+
+
+def fmt_value(value: Any) -> str:
+    """Text of a value in the table."""
+    if value is None:
+        return 'not measured'
+    if isinstance(value, bool):
+        return 'yes' if value else 'no'
+    if isinstance(value, float):
+        return f'{value:.4g}'
+    return str(value)
+
+
+def format_table(figures: Sequence[Figure]) -> list[str]:
+    """Lines of the table: section, figure, measured, target, met."""
+    rows = [('section', 'figure', 'measured', 'target', 'met')]
+    for f in figures:
+        met = '' if f.ok is None else ('yes' if f.ok else 'NO')
+        rows.append((f.section, f.name, fmt_value(f.value), f.target or '-', met))
+    widths = [max(len(r[i]) for r in rows) for i in range(5)]
+    lines = ['  '.join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
+    lines.insert(1, '  '.join('-' * w for w in widths))
+    return lines
+
+
+def triple(stats: Mapping[str, Any], prefix: str, scale: float = 1e3) -> str | None:
+    """``p50 / p99 / max`` of ``prefix`` in ms (None if absent)."""
+    values = [stats.get(f'{prefix}_{k}') for k in ('p50', 'p99', 'max')]
+    if any(v is None for v in values):
+        return None
+    return ' / '.join(f'{scale * v:.3g}' for v in values)
+
+
+SECTIONS: dict[str, Callable[[argparse.Namespace], list[Figure]]] = {}
 
 
 def section(name: str):
@@ -36,13 +140,41 @@ def section(name: str):
     return wrap
 
 
+def bench_environment(base: Mapping[str, str] | None = None) -> dict[str, str]:
+    """
+    Return the environment of scripts/env.sh for DDS processes (not the caller's).
+
+    Localhost discovery, Fast DDS, ``ROS_DOMAIN_ID`` = ``FJ_DOMAIN_ID`` if set, else one
+    derived from this process's id (1..100), and this Python's bin directory first on PATH.
+    """
+    env = dict(os.environ if base is None else base)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['RMW_IMPLEMENTATION'] = 'rmw_fastrtps_cpp'
+    domain = env.get('FJ_DOMAIN_ID', '')
+    env['ROS_DOMAIN_ID'] = domain if domain.isdigit() else str(os.getpid() % 100 + 1)
+    env['PATH'] = os.pathsep.join([str(Path(sys.executable).parent), env.get('PATH', '')])
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def _module(name: str, *args: str) -> list[str]:
+    return [sys.executable, '-m', name, *args]
+
+
+def _run(cmd: list[str], env: Mapping[str, str], log: Path, timeout: float) -> int:
+    """Run a command with its output to ``log``; return its exit status."""
+    with open(log, 'wb') as out:
+        return subprocess.run(cmd, env=dict(env), stdout=out, stderr=subprocess.STDOUT,
+                              stdin=subprocess.DEVNULL, timeout=timeout).returncode
+
+
 def _loop(files: list[str]):
     from fj_sim.offline import ClosedLoop
     return ClosedLoop.from_files(files)
 
 
 @section('core')
-def bench_core(args: argparse.Namespace) -> list[tuple[str, str]]:
+def bench_core(args: argparse.Namespace) -> list[Figure]:
     """Microseconds per control period on inputs recorded from a closed-loop run."""
     rows = []
     for label, name in (('default', 'default.yaml'), ('paper', 'paper.yaml')):
@@ -68,13 +200,14 @@ def bench_core(args: argparse.Namespace) -> list[tuple[str, str]]:
         samples.sort()
         median = samples[len(samples) // 2] / 1e3
         p99 = samples[int(0.99 * len(samples))] / 1e3
-        rows.append((f'core, {label}: us per control period (median / p99)',
-                     f'{median:.1f} / {p99:.1f}  (target <= 20)'))
+        rows.append(figure('core', f'{label}: us per control period, median', median, '<=',
+                           20.0))
+        rows.append(figure('core', f'{label}: us per control period, p99', p99))
     return rows
 
 
 @section('offline')
-def bench_offline(args: argparse.Namespace) -> list[tuple[str, str]]:
+def bench_offline(args: argparse.Namespace) -> list[Figure]:
     """Wall time of a 10 s offline run of the default (median of 3)."""
     files = [str(config_dir() / 'default.yaml')]
     times = []
@@ -84,8 +217,272 @@ def bench_offline(args: argparse.Namespace) -> list[tuple[str, str]]:
         loop.run(10.0)
         times.append(time.perf_counter() - start)
     wall = statistics.median(times)
-    return [('offline: wall time of 10 s of the default (median of 3)',
-             f'{wall:.3f} s, real-time factor {10.0 / wall:.1f}  (target <= 1 s)')]
+    return [figure('offline', 'wall time of 10 s of the default, s (median of 3)', wall, '<=',
+                   1.0),
+            figure('offline', 'real-time factor', 10.0 / wall)]
+
+
+@section('analysis')
+def bench_analysis(args: argparse.Namespace) -> list[Figure]:
+    """Seconds for the fj-analyze command on a 60 s simulated bag (median of 3)."""
+    with tempfile.TemporaryDirectory(prefix='fj-bench-') as tmp:
+        bag = Path(tmp) / 'sim60'
+        env = bench_environment()
+        status = _run(_module('fj_control.cli.simulate', str(config_dir() / 'default.yaml'),
+                              '--duration', '60', '--bag', str(bag), '--quiet'), env,
+                      Path(tmp) / 'simulate.log', 600)
+        if status != 0:
+            return [figure('analysis', 'fj-simulate --bag of 60 s failed', None)]
+        times = []
+        for i in range(3):
+            start = time.perf_counter()
+            status = _run(_module('fj_control.cli.analyze', str(bag), '--out',
+                                  str(Path(tmp) / f'a{i}'), '--quiet'), env,
+                          Path(tmp) / 'analyze.log', 600)
+            times.append(time.perf_counter() - start if status == 0 else None)
+        valid = [t for t in times if t is not None]
+        wall = statistics.median(valid) if len(valid) == len(times) else None
+        from fj_control.bag import open_bag
+        with open_bag(bag) as reader:
+            messages = reader.summary().message_count
+    return [figure('analysis', f'fj-analyze of a 60 s bag ({messages} messages, plots), s',
+                   wall, '<=', 3.0)]
+
+
+# -- the graph -----------------------------------------------------------------------------
+
+def recording_loss(record: Mapping[str, str]) -> dict[str, Any]:
+    """
+    Messages lost by the recorder, from the bag's ``recording`` metadata record.
+
+    Returns
+    -------
+    dict
+        ``lost`` = sequence gaps of single-publisher topics + messages received but not
+        written; ``unknown_gaps`` = topics with several publishers (``/diagnostics``), whose
+        gaps cannot be told from sequence numbers; ``joined_late`` = messages published
+        before the recorder's subscription matched (not a loss of the recording).
+
+    """
+    def load(key: str) -> dict[str, Any]:
+        try:
+            value = json.loads(record.get(key, '{}'))
+        except ValueError:
+            return {}
+        return value if isinstance(value, dict) else {}
+
+    gaps, received, written = load('publication_gaps'), load('received'), load('written')
+    lost = sum(int(v) for v in gaps.values() if v is not None)
+    lost += sum(max(int(received.get(t, 0)) - int(written.get(t, 0)), 0) for t in received)
+    return {'lost': lost, 'unknown_gaps': sorted(t for t, v in gaps.items() if v is None),
+            'joined_late': sum(int(v) for v in load('missed_before_subscription').values()),
+            'received': sum(int(v) for v in received.values())}
+
+
+def _offline_metrics(files: list[str], duration: float) -> dict[str, Any]:
+    from fj_control.metrics import run_metrics
+    return run_metrics(_loop(files).run(duration))
+
+
+def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any] | None,
+                  loss: Mapping[str, Any] | None, offline: Mapping[str, Any] | None
+                  ) -> list[Figure]:
+    """
+    Compute the figures of one free-running graph run.
+
+    Parameters
+    ----------
+    label
+        Section label, e.g. ``graph events``.
+    analysis
+        ``results`` of :func:`fj_control.analyze.analyze_bag` on the run's bag.
+    cpu
+        fj-run's ``cpu.json``.
+    loss
+        :func:`recording_loss` of the bag's ``recording`` record.
+    offline
+        fj-simulate's metrics for the same config over the same controlled time.
+
+    """
+    out: list[Figure] = []
+    timing = analysis.get('loop_timing') or {}
+    for node in TIMED:
+        t = timing.get(node, {})
+        out.append(figure(label, f'{node}: achieved rate, Hz', t.get('rate_hz')))
+        out.append(figure(label, f'{node}: period p50 / p99 / max, ms', None,
+                          shown=triple(t, 'period')))
+    ctl = timing.get('controller', {})
+    share = ctl.get('late_share')
+    out.append(figure(label, 'controller: periods within 1.2x nominal, %',
+                      None if share is None else 100.0 * (1.0 - share), '>=', 99.5))
+    plant_share = timing.get('plant', {}).get('late_share')
+    out.append(figure(label, 'plant: periods within 1.2x nominal, %',
+                      None if plant_share is None else 100.0 * (1.0 - plant_share)))
+    out.append(figure(label, 'state-to-command latency p50 / p99 / max, ms', None,
+                      shown=triple(ctl, 'latency')))
+    p99 = ctl.get('latency_p99')
+    out.append(figure(label, 'state-to-command latency p99, ms',
+                      None if p99 is None else 1e3 * p99, '<=', 1.0))
+    nodes = (cpu or {}).get('nodes', {})
+    for node in GRAPH_NODES:
+        out.append(figure(label, f'{node}: CPU, cores', nodes.get(node, {}).get('cores')))
+    out.append(figure(label, 'CPU total, cores', (cpu or {}).get('total', {}).get('cores'),
+                      '<=', 1.2))
+    out.append(figure(label, 'recorded messages lost', (loss or {}).get('lost'), '==', 0))
+    metrics = analysis.get('metrics', {})
+    out.append(figure(label, 'bound held', metrics.get('bound_held')))
+    for key in ('max_abs_error_after_T1', 'rms_error_after_T1'):
+        got, ref = metrics.get(key), (offline or {}).get(key)
+        ratio = got / ref if got is not None and ref else None
+        out.append(figure(label, f'{key}: graph / fj-simulate', ratio, '<=', 2.0))
+    return out
+
+
+def _graph_run(args: argparse.Namespace, executor: str, tmp: Path) -> list[Figure]:
+    label = f'graph {executor}'
+    record = tmp / f'graph-{executor}'
+    cmd = _module('fj_control.cli.run', str(config_dir() / 'default.yaml'), '--duration',
+                  f'{args.graph_duration:g}', '--record', str(record),
+                  '-p', f'*.executor:={executor}')
+    log = tmp / f'graph-{executor}.log'
+    status = _run(cmd, bench_environment(), log, args.graph_duration + 180)
+    if not (record / 'metadata.yaml').is_file():
+        return [figure(label, f'fj-run failed (status {status}); see {log}', None)]
+    from fj_control.analyze import analyze_bag
+    from fj_control.bag import open_bag
+    analysis = analyze_bag(record).results
+    with open_bag(record) as reader:
+        records = {m.name: m.data for m in reader.metadata()}
+    cpu_path = record / 'cpu.json'
+    cpu = json.loads(cpu_path.read_text()) if cpu_path.is_file() else None
+    loss = recording_loss(records['recording']) if 'recording' in records else None
+    duration = analysis.get('metrics', {}).get('duration')
+    offline = _offline_metrics([str(config_dir() / 'default.yaml')], duration) \
+        if duration else None
+    figures = graph_figures(label, analysis, cpu, loss, offline)
+    if status != 0:
+        figures.append(figure(label, f'fj-run exit status (see {log})', status, '==', 0))
+    return figures
+
+
+def side_by_side(runs: Mapping[str, Sequence[Figure]]) -> list[Figure]:
+    """Merge per-executor figure lists into one list, figure by figure (same order)."""
+    merged: list[Figure] = []
+    for figures in itertools.zip_longest(*runs.values()):
+        merged += [f for f in figures if f is not None]
+    return merged
+
+
+@section('graph')
+def bench_graph(args: argparse.Namespace) -> list[Figure]:
+    """Run the free-running graph at 1 kHz once per executor; figures interleaved."""
+    keep = Path(args.keep) if args.keep else None
+    with tempfile.TemporaryDirectory(prefix='fj-bench-') as tmp:
+        base = keep or Path(tmp)
+        base.mkdir(parents=True, exist_ok=True)
+        runs = {e: _graph_run(args, e, base) for e in args.executors}
+    return side_by_side(runs)
+
+
+@section('lockstep')
+def bench_lockstep(args: argparse.Namespace) -> list[Figure]:
+    """Measure the steps per second of a recorded lockstep run of the default."""
+    with tempfile.TemporaryDirectory(prefix='fj-bench-') as tmp:
+        record = Path(tmp) / 'lockstep'
+        log = Path(tmp) / 'lockstep.log'
+        start = time.perf_counter()
+        status = _run(_module('fj_control.cli.run', str(config_dir() / 'default.yaml'),
+                              '--lockstep', '--duration', f'{args.lockstep_duration:g}',
+                              '--record', str(record)), bench_environment(), log,
+                      args.lockstep_duration * 10 + 180)
+        wall = time.perf_counter() - start
+        if status != 0 or not (record / 'metadata.yaml').is_file():
+            return [figure('lockstep', f'fj-run --lockstep failed (status {status})', None)]
+        from fj_control.analyze import analyze_bag
+        results = analyze_bag(record).results
+    rate = (results.get('loop_timing') or {}).get('plant', {}).get('rate_hz')
+    steps = int(round(args.lockstep_duration * 1000)) + 1
+    return [figure('lockstep', 'steps per second (plant loop_timing)', rate, '>=', 1500.0),
+            figure('lockstep', f'fj-run wall time for {steps} steps incl. start-up, s', wall),
+            figure('lockstep', 'bound held', results['metrics'].get('bound_held'))]
+
+
+# -- the recorder --------------------------------------------------------------------------
+
+def _read_json_line(proc: subprocess.Popen, timeout: float) -> dict[str, Any] | None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stdout], [], [], max(0.0, deadline - time.monotonic()))
+        if not ready:
+            return None
+        line = proc.stdout.readline()
+        if not line:
+            return None
+        try:
+            return json.loads(line)
+        except ValueError:
+            continue
+    return None
+
+
+def _recorder_trial(rate: float, duration: float, tmp: Path) -> dict[str, Any]:
+    """One load level: publish ``rate`` msg/s on 8 topics, record, compare the counts."""
+    env = bench_environment()
+    bag = tmp / f'rec-{int(rate)}'
+    params = tmp / f'rec-{int(rate)}.yaml'
+    topics = [f'bench_{i}' for i in range(RECORDER_TOPICS)]
+    params.write_text(yaml.safe_dump({'recorder': {'ros__parameters': {
+        'output': str(bag), 'topics': topics, 'discovery_timeout': 10.0}}}))
+    recorder = subprocess.Popen(
+        _module('fj_control.nodes.recorder_node', '--ros-args', '--params-file', str(params)),
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    publisher = subprocess.Popen(
+        _module('fj_control.cli.bench_publisher', f'{rate:g}', f'{duration:g}',
+                str(RECORDER_TOPICS)), env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        started = _read_json_line(publisher, 90)
+        done = _read_json_line(publisher, duration + 60) if started else None
+        publisher.wait(timeout=30)
+    finally:
+        if publisher.poll() is None:
+            publisher.kill()
+        recorder.send_signal(signal.SIGINT)
+        try:
+            recorder.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            recorder.kill()
+    if not done or 'published' not in done:
+        return {'rate': rate, 'error': 'publisher did not finish'}
+    from fj_control.bag import open_bag
+    with open_bag(bag) as reader:
+        record = {m.name: m.data for m in reader.metadata()}.get('recording', {})
+    received = json.loads(record.get('received', '{}'))
+    written = json.loads(record.get('written', '{}'))
+    published = sum(done['published'].values())
+    got = sum(min(int(received.get('/' + t.lstrip('/'), 0)),
+                  int(written.get('/' + t.lstrip('/'), 0))) for t in done['published'])
+    return {'rate': rate, 'published': published, 'achieved': published / done['seconds'],
+            'recorded': got, 'lost': published - got}
+
+
+@section('recorder')
+def bench_recorder(args: argparse.Namespace) -> list[Figure]:
+    """Find the highest load the recorder takes with zero loss, over increasing rates."""
+    best, trials = None, []
+    with tempfile.TemporaryDirectory(prefix='fj-bench-') as tmp:
+        for rate in args.recorder_rates:
+            trial = _recorder_trial(rate, args.recorder_duration, Path(tmp))
+            trials.append(trial)
+            if trial.get('lost') != 0:
+                break
+            best = trial['achieved']
+    out = [figure('recorder', f'{RECORDER_TOPICS} topics: msg/s sustained with zero loss', best,
+                  '>=', 20_000.0)]
+    for t in trials:
+        shown = (t['error'] if 'error' in t else
+                 f'{t["achieved"]:.0f} msg/s published, {t["lost"]} lost')
+        out.append(figure('recorder', f'asked {t["rate"]:.0f} msg/s', None, shown=shown))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,23 +491,41 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('sections', nargs='*', help=f'any of {", ".join(SECTIONS)}')
     p.add_argument('--periods', type=int, default=10000, help='control periods to time')
+    p.add_argument('--graph-duration', type=float, default=30.0,
+                   help='graph: seconds of each free-running run (default 30)')
+    p.add_argument('--executors', nargs='+', choices=EXECUTORS, default=list(EXECUTORS),
+                   help='graph: executors to run (default both)')
+    p.add_argument('--keep', metavar='DIR', help='graph: keep the bags and logs in DIR')
+    p.add_argument('--lockstep-duration', type=float, default=5.0,
+                   help='lockstep: simulated seconds (default 5)')
+    p.add_argument('--recorder-duration', type=float, default=5.0,
+                   help='recorder: seconds per load level (default 5)')
+    p.add_argument('--recorder-rates', type=float, nargs='+', default=list(RECORDER_RATES),
+                   help='recorder: load levels in msg/s, increasing')
+    p.add_argument('--json', type=Path, metavar='PATH', help='also write the figures as JSON')
     args = p.parse_args(argv)
-    chosen = args.sections or [s for s in ('core', 'offline', 'analysis') if s in SECTIONS]
+    chosen = args.sections or ['core', 'offline', 'analysis']
     unknown = [s for s in chosen if s not in SECTIONS]
     if unknown:
         print(f'fj-bench: unknown section(s) {", ".join(unknown)}; known: '
               f'{", ".join(SECTIONS)}', file=sys.stderr)
         return 2
-    print(f'machine: {platform.machine()}, {platform.python_implementation()} '
-          f'{platform.python_version()}, {platform.system()} {platform.release()}')
-    width = 0
-    results = []
+    machine = (f'{platform.machine()}, {os.cpu_count()} CPUs, '
+               f'{platform.python_implementation()} {platform.python_version()}, '
+               f'{platform.system()} {platform.release()}')
+    print(f'machine: {machine}', flush=True)
+    figures: list[Figure] = []
     for name in chosen:
-        rows = SECTIONS[name](args)
-        results += rows
-        for label, value in rows:
-            width = max(width, len(label))
-            print(f'{label:<70} {value}', flush=True)
+        start = time.perf_counter()
+        new = SECTIONS[name](args)
+        figures += new
+        print(f'-- {name}: {len(new)} figures in {time.perf_counter() - start:.0f} s',
+              flush=True)
+    print('\n'.join(format_table(figures)))
+    if args.json:
+        args.json.write_text(json.dumps({'machine': machine, 'sections': chosen,
+                                         'figures': [asdict(f) for f in figures]},
+                                        indent=2) + '\n')
     return 0
 
 

@@ -1,0 +1,97 @@
+"""
+fj-bench's table and figures from given measurements (the benchmarks themselves are not run).
+
+Targets are checked on both sides of each threshold; the graph figures are computed from a
+hand-made analysis, CPU report and recording record whose answers are known.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+
+from fj_control.cli.bench import (
+    bench_environment,
+    figure,
+    format_table,
+    graph_figures,
+    recording_loss,
+    side_by_side,
+)
+
+
+def _by_name(figures):
+    return {f.name: f for f in figures}
+
+
+def test_targets_on_both_sides_of_the_threshold():
+    assert figure('s', 'x', 1.0, '<=', 1.0).ok is True
+    assert figure('s', 'x', 1.0000001, '<=', 1.0).ok is False
+    assert figure('s', 'x', 1499.9, '>=', 1500.0).ok is False
+    assert figure('s', 'x', 0, '==', 0).ok is True
+    assert figure('s', 'x', None, '<=', 1.0).ok is None  # not measured is not met
+    assert figure('s', 'x', 3.0).ok is None and figure('s', 'x', 3.0).target == ''
+
+
+def test_table_columns_align_and_mark_misses():
+    lines = format_table([figure('graph events', 'CPU total, cores', 0.84, '<=', 1.2),
+                          figure('lockstep', 'steps per second', 462.3, '>=', 1500.0),
+                          figure('recorder', 'note', None, shown='19968 msg/s, 0 lost')])
+    assert lines[0].split() == ['section', 'figure', 'measured', 'target', 'met']
+    starts = [lines[0].index(h) for h in ('figure', 'measured', 'target')]
+    for line in lines[2:]:
+        for col in starts:
+            assert line[col - 2:col] == '  ' and line[col] != ' '
+    cells = [re.split(r'\s{2,}', line) for line in lines[2:]]
+    assert cells[0] == ['graph events', 'CPU total, cores', '0.84', '<= 1.2', 'yes']
+    assert cells[1] == ['lockstep', 'steps per second', '462.3', '>= 1500', 'NO']
+    assert cells[2] == ['recorder', 'note', '19968 msg/s, 0 lost', '-']
+
+
+def test_recording_loss_counts_gaps_and_unwritten_messages():
+    record = {'received': json.dumps({'/a': 100, '/b': 50, '/diagnostics': 9}),
+              'written': json.dumps({'/a': 100, '/b': 47, '/diagnostics': 9}),
+              'publication_gaps': json.dumps({'/a': 2, '/b': 0, '/diagnostics': None}),
+              'missed_before_subscription': json.dumps({'/a': 236, '/b': 0})}
+    loss = recording_loss(record)
+    assert loss == {'lost': 2 + 3, 'unknown_gaps': ['/diagnostics'], 'joined_late': 236,
+                    'received': 159}
+
+
+def test_graph_figures_from_given_measurements():
+    analysis = {
+        'loop_timing': {
+            'controller': {'rate_hz': 998.0, 'period_p50': 1e-3, 'period_p99': 1.1e-3,
+                           'period_max': 2e-3, 'late_share': 0.004, 'latency_p50': 2e-4,
+                           'latency_p99': 9e-4, 'latency_max': 3e-3},
+            'plant': {'rate_hz': 1000.0, 'late_share': 0.01}},
+        'metrics': {'bound_held': True, 'max_abs_error_after_T1': 6e-5,
+                    'rms_error_after_T1': 3e-5}}
+    cpu = {'nodes': {'plant': {'cores': 0.3}}, 'total': {'cores': 1.25}}
+    got = _by_name(graph_figures('graph events', analysis, cpu, {'lost': 0},
+                                 {'max_abs_error_after_T1': 3e-5, 'rms_error_after_T1': 1e-5}))
+    within = got['controller: periods within 1.2x nominal, %']
+    assert abs(within.value - 99.6) < 1e-9 and within.ok is True
+    assert got['state-to-command latency p99, ms'].ok is True
+    assert got['state-to-command latency p50 / p99 / max, ms'].value == '0.2 / 0.9 / 3'
+    assert got['CPU total, cores'].ok is False
+    assert got['plant: CPU, cores'].value == 0.3
+    assert got['estimator: CPU, cores'].value is None
+    assert got['recorded messages lost'].ok is True
+    assert got['max_abs_error_after_T1: graph / fj-simulate'].value == 2.0
+    assert got['max_abs_error_after_T1: graph / fj-simulate'].ok is True
+    assert got['rms_error_after_T1: graph / fj-simulate'].ok is False  # 3x
+    assert got['estimator: period p50 / p99 / max, ms'].value is None
+    merged = side_by_side({'a': [figure('a', 'x', 1), figure('a', 'y', 2)],
+                           'b': [figure('b', 'x', 3)]})
+    assert [(f.section, f.name) for f in merged] == [('a', 'x'), ('b', 'x'), ('a', 'y')]
+
+
+def test_bench_environment_is_set_whatever_the_caller_has():
+    env = bench_environment({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_DOMAIN_ID': '7',
+                             'FJ_DOMAIN_ID': '42', 'PATH': '/usr/bin'})
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    assert env['ROS_DOMAIN_ID'] == '42'
+    assert env['RMW_IMPLEMENTATION'] == 'rmw_fastrtps_cpp'
+    own = bench_environment({'ROS_DOMAIN_ID': '7', 'PATH': '/usr/bin'})['ROS_DOMAIN_ID']
+    assert 1 <= int(own) <= 100
