@@ -6,7 +6,8 @@ y_d'' (an acceleration).
 
 Free-running: a timer at ``rate_hz`` publishes y_d(t) stamped with the node's clock. When
 t = 0 is depends on ``start``: ``command`` (default) holds y_d(0) until the first
-``torque_command`` arrives, so that the reference starts with the closed loop whatever the
+valid ``torque_command`` arrives (finite, within ``effort_limit``; others are counted
+and warned about), so that the reference starts with the closed loop whatever the
 order the processes came up in (a controller starting far from y_d(0), or on a reference
 already moving, loses the bound of the default configuration); ``subscriber`` starts with
 the first period in which ``reference`` has a subscriber; ``now`` at once.
@@ -26,14 +27,15 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
-from fj_control.nodes.common import main as node_main
 from fj_control.nodes.common import (
+    CommandParser,
     publisher,
     SchemaParameters,
     set_stamp,
     stamp_ns,
     subscription,
 )
+from fj_control.nodes.common import main as node_main
 from fj_control.schema import make_component
 from fj_sim.offline import period_ns
 
@@ -56,6 +58,7 @@ class TrajectoryNode(Node):
         self.samples = 0
         self._start_ns: int | None = None
         self._first_wall: float | None = None
+        self.command_parser = CommandParser(self, 'torque_command')
         if self.lockstep:
             self.clock_sub = subscription(self, Clock, '/clock', self._on_clock)
         else:
@@ -92,6 +95,9 @@ class TrajectoryNode(Node):
         self._publish(ns * 1e-9, ns)
 
     def _on_command(self, msg: Float64) -> None:
+        # A malformed command (non-finite, beyond effort_limit) does not close the loop.
+        if self.command_parser(msg) is None:
+            return
         # The loop is closed: start the clock, and stop listening (1 kHz of callbacks).
         self._go = True
         if self.command_sub is not None:
@@ -114,7 +120,8 @@ class TrajectoryNode(Node):
         """Summarise the number and rate of published samples."""
         wall = time.monotonic() - self._first_wall if self._first_wall else 0.0
         rate = (self.samples - 1) / wall if wall > 0 else 0.0
-        return (f'{self.samples} references published ({rate:.1f} Hz)')
+        return (f'{self.samples} references published ({rate:.1f} Hz); rejected commands '
+                f'{self.command_parser.rejected}')
 
 
 def main(args=None) -> int:

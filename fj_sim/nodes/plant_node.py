@@ -37,7 +37,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
 from fj_control.nodes.common import (
-    finite_float,
+    CommandParser,
     publisher,
     SchemaParameters,
     set_stamp,
@@ -86,7 +86,8 @@ class PlantNode(Node):
         # Statistics (report()).
         self.steps = 0
         self.commands = 0
-        self.bad_commands = 0
+        self.saturated_commands = 0
+        self.command_parser = CommandParser(self, 'torque_command')
         self.unexpected_commands = 0
         self.zero_torque_periods = 0
         self.republished = 0
@@ -94,7 +95,6 @@ class PlantNode(Node):
         self._wall_start: float | None = None
         self._wall_end: float | None = None
         self.done: Future | None = None
-        self._warn_command = Throttled(self.get_logger())
         self._warn_overrun = Throttled(self.get_logger())
         if self.lockstep:
             self.clock_pub = publisher(self, ClockMsg, '/clock')
@@ -162,14 +162,21 @@ class PlantNode(Node):
 
     # --- free-running -------------------------------------------------------------------
 
+    @property
+    def bad_commands(self) -> int:
+        """Commands rejected (non-finite, or beyond ``effort_limit``)."""
+        return self.command_parser.rejected
+
     def _on_command(self, msg: Float64) -> None:
-        value = finite_float(msg.data)
+        # A non-finite command, or one beyond the physical effort_limit, is not used (the
+        # last good one is held, zero after command_timeout); one merely above the
+        # actuator's torque_limit is clamped by the plant, as offline (counted).
+        value = self.command_parser(msg)
         if value is None:
-            self.bad_commands += 1
-            self._warn_command('warning', f'torque_command rejected: {msg.data!r} is not '
-                               f'finite ({self.bad_commands} rejected so far)')
             return
         self.commands += 1
+        if self.plant.limit(value) != value:
+            self.saturated_commands += 1
         if self.lockstep:
             self._lockstep_command(value)
         else:
@@ -318,7 +325,8 @@ class PlantNode(Node):
                 f'lockstep: {self.steps} steps in {wall:.3f} s wall ({rate:.1f} steps/s); '
                 f'republished {self.republished}, duplicate answers dropped '
                 f'{self.duplicates}, unexpected commands {self.unexpected_commands}, '
-                f'rejected commands {self.bad_commands}')
+                f'rejected commands {self.bad_commands}, saturated commands '
+                f'{self.saturated_commands}')
         else:
             tick_rate = self.ticks / wall if wall > 0 else 0.0
             return (
@@ -326,7 +334,7 @@ class PlantNode(Node):
                 f'samples published ({tick_rate:.1f} Hz); commands {self.commands}, '
                 f'zero-torque periods '
                 f'{self.zero_torque_periods}, overruns {self.overruns}, rejected commands '
-                f'{self.bad_commands}')
+                f'{self.bad_commands}, saturated commands {self.saturated_commands}')
 
 
 def main(args=None) -> int:
