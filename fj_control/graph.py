@@ -55,6 +55,16 @@ class PlantShellParams:
 
 
 @dataclass(frozen=True)
+class EstimatorShellParams:
+    """Parameters of the estimator node that the offline simulator has no use for."""
+
+    max_gap: float = param(0.1, 'free-running: joint-state stamps further apart than this '
+                           '(the driver or the estimator was away) restart the filters from '
+                           'the measurement instead of integrating across the gap, s',
+                           low=0.0, open_low=True)
+
+
+@dataclass(frozen=True)
 class ControllerShellParams:
     """Parameters of the controller node that the offline simulator has no use for."""
 
@@ -62,7 +72,7 @@ class ControllerShellParams:
                           'long before the first step (processes still starting make the '
                           'first periods irregular, and the start-up transient is the most '
                           'sensitive part of the run), s', low=0.0, high=60.0)
-    input_timeout: float = param(0.05, 'free-running: once controlling, an input (joint '
+    input_timeout: float = param(0.1, 'free-running: once controlling, an input (joint '
                                  'state, reference, disturbance estimate) older than this '
                                  'latches a fault: zero torque until reset (~/reset), s',
                                  low=0.0, open_low=True)
@@ -95,7 +105,7 @@ class NodeSpec:
 
 NODES: tuple[NodeSpec, ...] = (
     NodeSpec('plant', 'plant', ('torque_command',), PlantShellParams),
-    NodeSpec('estimator', 'estimator', ('joint_states',)),
+    NodeSpec('estimator', 'estimator', ('joint_states',), EstimatorShellParams),
     NodeSpec('controller', 'controller', ('joint_states', 'reference', 'disturbance_estimate'),
              ControllerShellParams),
     NodeSpec('trajectory', 'trajectory', ('/clock', 'torque_command'), TrajectoryShellParams),

@@ -141,3 +141,17 @@ class Trajectory:
         s, c = math.sin(phase), math.cos(phase)
         a = p.amplitude
         return p.offset + a * s, a * omega * c, a * (omega_dot * c - omega * omega * s)
+
+
+def shift_reference(position: float, velocity: float, acceleration: float,
+                    dt: float) -> tuple[float, float]:
+    """
+    Return ``(y_d, y_d')`` moved ``dt`` s along the trajectory (second-order Taylor step).
+
+    Free-running, the reference and the joint state are sampled by different nodes, up to
+    a period apart; the controller needs y_d at the joint state's time (Eq.(21) compares
+    them sample by sample). The error of the step is ``y_d''' dt^3 / 6`` in position: about
+    1e-9 rad for y_d = sin 2t and dt = 1 ms, against 2e-3 rad for not shifting at all.
+    """
+    return (position + dt * (velocity + 0.5 * dt * acceleration),
+            velocity + dt * acceleration)

@@ -10,6 +10,7 @@ objects' outputs for the same inputs exactly.
 import math
 from pathlib import Path
 import re
+import time
 
 from node_harness import node_process, Recorder, Ros, wait_until
 import pytest
@@ -29,6 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = str(ROOT / 'config' / 'default.yaml')
 ANSWER_TIMEOUT_S = 5.0
 QUIET_S = 0.3
+#: First message of a test: published again each second until answered, this many times.
+HANDSHAKE_TRIES = 20
 
 
 @pytest.fixture(scope='module')
@@ -261,11 +264,11 @@ class _Driver:
     def send_and_wait(self, msgs, first=False):
         """Publish ``(topic, msg)`` pairs; return the one new answer (None if none came)."""
         deadline = ANSWER_TIMEOUT_S
-        while True:
+        for _ in range(int(HANDSHAKE_TRIES) if first else 1):
             for topic, msg in msgs:
                 self.pubs[topic].publish(msg)
             got = wait_until(lambda: self.answers(), 1.0 if first else deadline)
-            if got or not first:
+            if got:
                 break
         if not got:
             return None
@@ -344,14 +347,17 @@ def test_stand_in_driver_drives_the_estimator_exactly_like_the_core(ros, ros_env
     core = make_component('estimator', load_node([anywhere], 'estimator', ns))
     run = ClosedLoop.from_files([DEFAULT]).run(0.02).signals
     driver = _Driver(ros, ns, ('joint_states',), (f'{ns}/disturbance_estimate', JointState))
-    proc = node_process('estimator', ['--params-file', anywhere, '-r', f'__ns:={ns}'],
-                        ros_env)
-    # Irregular stamps: the filters advance over each stamp difference.
-    stamps = [0]
-    for k in range(1, run['time'].size):
-        stamps.append(stamps[-1] + (1_000_000 if k % 3 else 2_500_000))
+    # The samples' stamps advance by their own steps, slower than the clock while the test
+    # waits for answers: stamp_max_age is widened so that they stay acceptable.
+    proc = node_process('estimator', ['--params-file', anywhere, '-r', f'__ns:={ns}',
+                                      '-p', 'stamp_max_age:=60.0'], ros_env)
     try:
         assert wait_until(driver.matched, 20.0), proc.output
+        # Irregular stamps: the filters advance over each stamp difference. Free-running,
+        # stamps are checked against the clock (within stamp_max_age): they start now.
+        stamps = [time.time_ns()]
+        for k in range(1, run['time'].size):
+            stamps.append(stamps[-1] + (1_000_000 if k % 3 else 2_500_000))
         last = None
         for k, stamp in enumerate(stamps):
             x = [run[n][k] for n in ('measured_link_angle', 'measured_link_velocity',
@@ -394,7 +400,7 @@ def test_free_running_plant_applies_commands_and_times_them_out(ros, ros_env, an
         # Rejected, never applied (the plant keeps only the latest command: one at a time).
         for _ in range(20):
             cmd.publish(Float64(data=float('nan')))
-            if wait_until(lambda: 'not finite' in proc.output, 0.05):
+            if wait_until(lambda: 'non-finite' in proc.output, 0.05):
                 break
         assert applied_now() == 0.0 and proc.alive()
         for _ in range(60):
@@ -410,7 +416,7 @@ def test_free_running_plant_applies_commands_and_times_them_out(ros, ros_env, an
     assert all(list(m.name) == ['fj_link', 'fj_motor'] for m in msgs)
     stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in msgs]
     assert all((b - a) % 1_000_000 == 0 and b > a for a, b in zip(stamps, stamps[1:]))
-    assert 'not finite' in proc.output
+    assert 'non-finite' in proc.output
 
 
 def test_lockstep_plant_publishes_an_unanswered_step_again_and_drops_duplicates(

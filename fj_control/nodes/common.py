@@ -134,6 +134,62 @@ def subscription(node: Node, msg_type: Any, topic: str, callback: Callable[[Any]
                                         use_default_callbacks=False))
 
 
+class PolledSubscription:
+    """
+    A subscription that no executor dispatches: the node takes its newest message (`take`).
+
+    Free-running, the controller needs the reference and the disturbance estimate only when
+    a joint state arrives, and the plant the command only at its tick: a callback per
+    message would wake the process three times per period instead of once, and each wake-up
+    of a Python executor costs about 60 us here (README, Performance). rclpy has no public
+    way to keep an entity out of an executor (the events executor ignores callback groups),
+    so the subscription is created by the node and then removed from the node's list of
+    subscriptions, which both executors read; it is destroyed by :meth:`destroy`. History
+    depth 1: only the newest message is kept.
+    """
+
+    def __init__(self, node: Node, msg_type: Any, topic: str):
+        self.node = node
+        self.msg_type = msg_type
+        self.sub = subscription(node, msg_type, topic, _never, depth=1)
+        # Private rclpy state: if it is not where rclpy 7 keeps it, stay a normal
+        # subscription whose callback does nothing (take() still works: nothing is lost
+        # but the saving).
+        owned = getattr(node, '_subscriptions', None)
+        if isinstance(owned, list) and self.sub in owned:
+            owned.remove(self.sub)
+            self.polled = True
+        else:
+            self.polled = False
+        self.topic = topic
+
+    def take(self) -> tuple[Any, int] | None:
+        """Return ``(newest message, received_timestamp ns)`` since the last take, or None."""
+        newest = None
+        handle = self.sub.handle
+        while True:
+            taken = handle.take_message(self.msg_type, False)
+            if taken is None:
+                return newest
+            msg, info = taken
+            newest = (msg, info['received_timestamp'])
+
+    def get_publisher_count(self) -> int:
+        """Return the number of publishers matched to the subscription."""
+        return self.sub.get_publisher_count()
+
+    def destroy(self) -> None:
+        """Destroy the subscription (the node no longer knows it)."""
+        if self.polled:
+            self.sub.destroy()
+        else:
+            self.node.destroy_subscription(self.sub)
+
+
+def _never(msg: Any) -> None:
+    """Do nothing: a polled subscription's callback is never dispatched."""
+
+
 def stamp_ns(stamp: Any) -> int:
     """Integer nanoseconds of a ``builtin_interfaces/Time``."""
     return stamp.sec * 1_000_000_000 + stamp.nanosec
@@ -551,6 +607,22 @@ class _Stop:
         self.signal = signum
 
 
+def make_executor(node: Node) -> Any:
+    """
+    Return the executor the node's ``executor`` parameter names (events, single_threaded).
+
+    ``rclpy.experimental.EventsExecutor`` dispatches from C++ and costs about a third of the
+    ``SingleThreadedExecutor``'s CPU per wake-up here (README, Performance); both are spun
+    by :func:`main`'s ``spin_once`` loop, so both stop on SIGINT/SIGTERM the same way.
+    """
+    params = getattr(node, 'params', None)
+    kind = params.groups['loop'].executor if params is not None else 'single_threaded'
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    return SingleThreadedExecutor()
+
+
 def main(node_cls: type, args: Sequence[str] | None = None) -> int:
     """
     Run one node until Ctrl-C, SIGTERM or shutdown, the Jazzy way; return the exit code.
@@ -580,7 +652,7 @@ def main(node_cls: type, args: Sequence[str] | None = None) -> int:
     try:
         node = node_cls()
         done = getattr(node, 'done', None)
-        executor = SingleThreadedExecutor()
+        executor = make_executor(node)
         executor.add_node(node)
         while (stop.signal is None and rclpy.ok()
                and not (done is not None and done.done())):
@@ -608,6 +680,7 @@ def main(node_cls: type, args: Sequence[str] | None = None) -> int:
 
 
 __all__ = ['CommandParser', 'FIELD_LIMITS', 'JointSample', 'JointStateParser',
-           'SchemaParameters',
-           'StartupError', 'descriptor', 'finite_float', 'main', 'publisher', 'qos',
+           'PolledSubscription', 'SchemaParameters',
+           'StartupError', 'descriptor', 'finite_float', 'main', 'make_executor', 'publisher',
+           'qos',
            'set_stamp', 'stamp_ns', 'subscription']

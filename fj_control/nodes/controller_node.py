@@ -5,15 +5,30 @@ Subscribes ``joint_states``, ``reference`` and ``disturbance_estimate``; publish
 ``torque_command`` and the telemetry ``tracking_error``, ``performance_bound``,
 ``transformed_error`` (std_msgs/Float64).
 
-Free-running: a timer at ``rate_hz`` steps once per new joint state, with the latest
-reference and disturbance estimate; core time is the joint state's stamp minus the first
-one used, core dt the difference of the stamps used (1/rate_hz while the driver holds its
-rate, the true interval when a sample is late or skipped: taking 1/rate_hz for a longer
-interval loses the bound). A tick without a new joint state publishes nothing (the driver
-holds the last command). Nothing is published either while an input is missing or older
-than ``step_timeout`` (warned about), nor before every input has been arriving, and
-``torque_command`` has had a subscriber, for ``warmup`` s: the start-up transient is the
-most sensitive part of a run, and processes still starting make it irregular.
+Free-running: every new joint state is answered at once (the driver's rate is the control
+rate), with the latest disturbance estimate (the one of the previous joint state: waiting
+for the estimator's answer to this one would add its latency to every period) and the
+latest reference moved to the joint state's stamp along its own derivatives
+(:func:`fj_control.trajectories.shift_reference`; the two nodes sample up to a period
+apart). Core time is the joint state's stamp minus the first one used, core dt the
+difference of the stamps used (1/rate_hz while the driver holds its rate, the true interval
+when a sample is late or skipped: taking 1/rate_hz for a longer interval loses the bound).
+Triggering on the message rather than on a timer of its own takes the timer's phase (up to
+a period) out of the loop delay and a wake-up per period out of the CPU cost. Nothing is
+published while an input is missing or older than ``step_timeout`` (warned about), nor
+before every input has been arriving, and ``torque_command`` has had a subscriber, for
+``warmup`` s: the start-up transient is the most sensitive part of a run, and processes
+still starting make it irregular. A watchdog timer (:data:`WATCH_FREE_S`) detects inputs
+that stop.
+
+Faults (free-running): once controlling, an input whose newest sample arrived more than
+``input_timeout`` ago, an initial error outside rho(0) (the paper's |e(0)| < rho0), or a
+control law that fails, latches a fault: from then on every tick publishes zero torque,
+until the ``~/reset`` service (std_srvs/Trigger) clears it, which it does only while every
+input is fresh, or ``fault_auto_reset`` s of fresh inputs clear it by themselves. A reset
+restarts the controller (rho from rho(0), the differentiators from their inputs, after
+``warmup`` s of inputs) and asks the estimator (``estimator/reset``) to restart its filters
+from the next measurement, so there is no start-up kick from stale state.
 
 Lockstep: the torque for a step is computed exactly once, when a joint state, a reference
 and a disturbance estimate with the same stamp are all there, with t = stamp_ns 1e-9 and
@@ -38,22 +53,28 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
 
 from fj_control.differentiators import make_differentiator
 from fj_control.nodes.common import (
     JointSample,
     JointStateParser,
+    PolledSubscription,
     publisher,
     SchemaParameters,
     subscription,
     Throttled,
 )
 from fj_control.nodes.common import main as node_main
+from fj_control.nodes.health import counters, Diagnostics, ERROR, LoopTiming, OK, WARN
 from fj_control.performance import make_performance
 from fj_control.schema import make_component
+from fj_control.trajectories import shift_reference
 from fj_sim.offline import period_ns
 
 INPUTS = ('joint_states', 'reference', 'disturbance_estimate')
+#: Free-running watchdog period: stale inputs, the fault state's zero torque, auto reset.
+WATCH_FREE_S = 0.005
 #: Stamps kept waiting for their other inputs (lockstep).
 MAX_PENDING = 32
 
@@ -84,11 +105,19 @@ class ControllerNode(Node):
         self.telemetry = {name: publisher(self, Float64, name)
                           for name in ('tracking_error', 'performance_bound',
                                        'transformed_error')}
-        # Free-running, only the latest of each input matters: depth 1 lets a busy node skip
-        # stale messages instead of working through a backlog, a period of delay each.
-        depth = None if self.lockstep else 1
-        self.subs = [subscription(self, JointState, name, self._callback(name), depth)
-                     for name in INPUTS]
+        self.polls: dict[str, PolledSubscription] = {}
+        self._handlers = {name: self._callback(name) for name in INPUTS}
+        if self.lockstep:
+            self.subs = [subscription(self, JointState, name, self._handlers[name])
+                         for name in INPUTS]
+        else:
+            # Free-running, only the latest of each input matters: depth 1 lets a busy node
+            # skip stale messages instead of working through a backlog, a period of delay
+            # each. The joint state triggers the step; the other two are taken then.
+            self.subs = [subscription(self, JointState, 'joint_states',
+                                      self._handlers['joint_states'], 1)]
+            self.polls = {name: PolledSubscription(self, JointState, name)
+                          for name in ('reference', 'disturbance_estimate')}
         self.steps = 0
         self.repeated = 0
         self.ignored = 0
@@ -97,6 +126,20 @@ class ControllerNode(Node):
         logger = self.get_logger()
         self._warn_step, self._warn_idle, self._warn_old = (Throttled(logger) for _ in range(3))
         self._last_torque = Float64()
+        self._zero_torque = Float64()
+        self._zero_torque.data = 0.0
+        self.timing = LoopTiming(self, self.NODE_NAME, self.lockstep, loop.telemetry_period,
+                                 self.dt)
+        #: free-running: starting (waiting for inputs / warm-up), controlling, fault.
+        self.state = 'controlling' if self.lockstep else 'starting'
+        self.fault_reason = ''
+        self.faults = 0
+        self.resets = 0
+        self.fault_ticks = 0
+        self._reported: dict[str, int] = {}
+        self.diagnostics = Diagnostics(self, loop.diagnostics_period, self._status, self.timing,
+                                       hardware_id=link,
+                                       running=lambda: self.state == 'controlling')
         if self.lockstep:
             self._pending: dict[int, dict[str, JointSample]] = {}
             self._since: dict[int, float] = {}
@@ -111,7 +154,10 @@ class ControllerNode(Node):
             self._last_step_at: float | None = None
             self._ready_since: float | None = None
             self._created = time.monotonic()
-            self.timer = self.create_timer(self.dt, self._tick)
+            self._fresh_since: float | None = None
+            self.reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
+            self.estimator_reset = self.create_client(Trigger, 'estimator/reset')
+            self.timer = self.create_timer(WATCH_FREE_S, self._watch_free)
         # The first log call of a process costs about 20 ms (rclpy inspects the caller's
         # frame; caches fill): pay it here, not at the first control step.
         self.get_logger().info(
@@ -148,11 +194,23 @@ class ControllerNode(Node):
                 return
             if self.lockstep:
                 self._offer(name, sample)
-            else:
-                self._latest[name] = sample
+                return
+            previous = self._latest.get(name)
+            if previous is None or sample.stamp_ns > previous.stamp_ns:
+                # Fresh means a new sample: a source repeating its last stamp is stale.
                 self._received[name] = time.monotonic()
+            self._latest[name] = sample
+            if name == 'joint_states':
+                self._control()
 
         return on_message
+
+    def destroy_node(self) -> bool:
+        """Destroy the polled subscriptions (the node does not know them), then the node."""
+        for poll in self.polls.values():
+            poll.destroy()
+        self.polls = {}
+        return super().destroy_node()
 
     # --- the control step -------------------------------------------------------------------
 
@@ -160,12 +218,19 @@ class ControllerNode(Node):
         js, ref = inputs['joint_states'], inputs['reference']
         est = inputs['disturbance_estimate']
         (q, th), (qd, thd) = js.position, js.velocity
+        yd, yd_rate = ref.position[0], ref.velocity[0]
+        if ref.stamp_ns != js.stamp_ns:
+            # y_d'' is optional in the reference (effort may be empty): then a first-order step.
+            yd, yd_rate = shift_reference(yd, yd_rate, ref.effort[0] if ref.effort else 0.0,
+                                          (js.stamp_ns - ref.stamp_ns) * 1e-9)
         try:
-            tau = self.controller.step(t, q, qd, th, thd, ref.position[0], ref.velocity[0],
+            tau = self.controller.step(t, q, qd, th, thd, yd, yd_rate,
                                        est.effort[0], est.effort[1], dt)
         except ArithmeticError as exc:  # a diverged loop must not end the node
             self.unsafe += 1
             self._warn_step('error', f'control step failed ({exc!r}): no command sent')
+            if not self.lockstep:
+                self._latch(f'control law failed: {exc!r}')
             return False
         limit = self.controller.params.torque_limit
         if not (math.isfinite(tau) and -limit <= tau <= limit):
@@ -176,6 +241,8 @@ class ControllerNode(Node):
         msg = Float64()
         msg.data = tau
         self.torque_pub.publish(msg)
+        if not self.lockstep:
+            self.timing.add(time.time() - js.stamp_ns * 1e-9)
         self._last_torque = msg
         ctl = self.controller
         for name, value in (('tracking_error', ctl.error), ('performance_bound', ctl.bound),
@@ -191,35 +258,175 @@ class ControllerNode(Node):
 
     # --- free-running -------------------------------------------------------------------
 
-    def _tick(self) -> None:
+    def _control(self) -> None:
+        """Free-running: answer the joint state just received."""
+        for name, poll in self.polls.items():
+            taken = poll.take()
+            if taken is not None:
+                self._handlers[name](taken[0])
         now = time.monotonic()
-        latest = self._latest
-        js = latest.get('joint_states')
-        if js is not None and self._last_ns is not None and js.stamp_ns <= self._last_ns:
-            self._idle(now)  # no new sample since the last step
+        if self.state == 'fault':
+            self.torque_pub.publish(self._zero_torque)
             return
+        latest = self._latest
+        js = latest['joint_states']
+        if self.state == 'controlling':
+            if js.stamp_ns <= self._last_ns or self._check_stale(now):
+                return
+        elif not self._ready(now, js):
+            return
+        # Time and period of the samples themselves (see the module docstring).
+        dt = (js.stamp_ns - self._last_ns) * 1e-9 if js.stamp_ns > self._last_ns else self.dt
+        self.timing.mark()
+        self.timing.add(time.time() - js.stamp_ns * 1e-9)
+        self._step((js.stamp_ns - self._start_ns) * 1e-9, dt, latest)
+        self._last_ns = js.stamp_ns
+        self._last_step_at = now
+
+    def _ready(self, now: float, js: JointSample | None) -> bool:
+        """Return True once the first step may be taken (the state is then controlling)."""
+        latest = self._latest
+        if js is not None and self._last_ns is not None and js.stamp_ns <= self._last_ns:
+            self._idle(now)
+            return False
         timeout = self.params.groups['loop'].step_timeout
         missing = [n for n in INPUTS if n not in latest]
         stale = [n for n in INPUTS if n in self._received and now - self._received[n] > timeout]
         if missing or stale or self.torque_pub.get_subscription_count() == 0:
             self._ready_since = None
             self._idle(now)
+            return False
+        # Start once every input arrives and the command has a reader, for `warmup` s.
+        if self._ready_since is None:
+            self._ready_since = now
+        warmup = self.params.groups['shell'].warmup
+        if now - self._ready_since < warmup:
+            return False
+        error = js.position[0] - latest['reference'].position[0]
+        rho0 = self.controller.performance.evaluate(0.0)[0]
+        if self.controller.params.method != 'pd' and not abs(error) < rho0:
+            self._latch(f'initial error |e(0)| = {abs(error):.6g} rad is not inside rho(0) = '
+                        f'{rho0:g} rad: prescribed performance cannot start (Eq.(20))')
+            return False
+        self._start_ns = self._last_ns = js.stamp_ns
+        self.state = 'controlling'
+        self.get_logger().info(f'inputs and a torque_command subscriber present for '
+                               f'{warmup:g} s: controlling')
+        return True
+
+    # --- faults -----------------------------------------------------------------------
+
+    def _latch(self, reason: str) -> None:
+        """Enter the fault state: zero torque from now on, until a reset."""
+        self.state = 'fault'
+        self.fault_reason = reason
+        self.faults += 1
+        self._fresh_since = None
+        self.torque_pub.publish(self._zero_torque)
+        self.get_logger().error(f'FAULT latched: {reason}; commanding zero torque until '
+                                f'reset (service {self.reset_service.srv_name})')
+
+    def _check_stale(self, now: float) -> bool:
+        """Latch a fault and return True if an input is older than input_timeout."""
+        timeout = self.params.groups['shell'].input_timeout
+        received = self._received
+        stale = [n for n in INPUTS if now - received[n] > timeout]
+        if not stale:
+            return False
+        ages = ', '.join(f'{n} {1e3 * (now - received[n]):.0f} ms' for n in stale)
+        self._latch(f'stale input: {ages} old (input_timeout {1e3 * timeout:g} ms)')
+        return True
+
+    def _watch_free(self) -> None:
+        now = time.monotonic()
+        if self.state == 'controlling':
+            self._check_stale(now)
+        elif self.state == 'fault':
+            self._fault_tick(now)
+        elif 'joint_states' not in self._latest:
+            self._idle(now)
+
+    def _fault_tick(self, now: float) -> None:
+        # Zero torque also when no joint state comes to be answered (the driver's own
+        # command_timeout is the second line).
+        self.torque_pub.publish(self._zero_torque)
+        self.fault_ticks += 1
+        auto = self.params.groups['shell'].fault_auto_reset
+        if auto <= 0.0:
             return
-        if self._last_ns is None:
-            # Start once every input arrives and the command has a reader, for `warmup` s.
-            if self._ready_since is None:
-                self._ready_since = now
-            warmup = self.params.groups['shell'].warmup
-            if now - self._ready_since < warmup:
-                return
-            self._start_ns = self._last_ns = js.stamp_ns
-            self.get_logger().info(f'inputs and a torque_command subscriber present for '
-                                   f'{warmup:g} s: controlling')
-        # Time and period of the samples themselves (see the module docstring).
-        dt = (js.stamp_ns - self._last_ns) * 1e-9 if js.stamp_ns > self._last_ns else self.dt
-        self._step((js.stamp_ns - self._start_ns) * 1e-9, dt, latest)
-        self._last_ns = js.stamp_ns
-        self._last_step_at = now
+        if self._stale(now):
+            self._fresh_since = None
+        elif self._fresh_since is None:
+            self._fresh_since = now
+        elif now - self._fresh_since >= auto:
+            self._clear(f'inputs fresh for {auto:g} s (fault_auto_reset)')
+
+    def _stale(self, now: float) -> list[str]:
+        timeout = self.params.groups['shell'].input_timeout
+        return [n for n in INPUTS
+                if n not in self._received or now - self._received[n] > timeout]
+
+    def _clear(self, by: str) -> None:
+        """Leave the fault state: restart the controller and the estimator's filters."""
+        self.controller.reset()
+        self.state = 'starting'
+        self._last_ns = self._start_ns = None
+        self._ready_since = None
+        self.resets += 1
+        estimator = 'estimator restart requested'
+        if self.estimator_reset.service_is_ready():
+            self.estimator_reset.call_async(Trigger.Request())
+        else:
+            estimator = 'no estimator reset service: its filters are not restarted'
+        self.get_logger().warning(f'fault cleared ({by}; was: {self.fault_reason}); '
+                                  f'{estimator}; control resumes after warmup')
+        self.fault_reason = ''
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response
+                  ) -> Trigger.Response:
+        if self.state != 'fault':
+            response.success = True
+            response.message = f'no fault to clear (state: {self.state})'
+            return response
+        stale = self._stale(time.monotonic())
+        if stale:
+            response.success = False
+            response.message = (f'fault kept ({self.fault_reason}): inputs not fresh: '
+                                f'{", ".join(stale)}')
+            return response
+        reason = self.fault_reason
+        self._clear('reset service')
+        response.success = True
+        response.message = f'fault cleared (was: {reason}); control resumes after warmup'
+        return response
+
+    # --- diagnostics ------------------------------------------------------------------
+
+    def _status(self) -> tuple[int, str, dict]:
+        ctl = self.controller
+        rejected = {n: p.rejected for n, p in self.parsers.items()}
+        values: dict = {'state': self.state, 'fault': self.state == 'fault',
+                        'fault_reason': self.fault_reason, 'faults': self.faults,
+                        'resets': self.resets, 'steps': self.steps,
+                        'bound_violations': ctl.bound_violations,
+                        'saturations': ctl.saturations, 'unsafe_torques': self.unsafe,
+                        'repeated_stamps': self.repeated, 'old_stamps': self.ignored}
+        for name, parser in self.parsers.items():
+            values[f'rejected_{name}'] = parser.rejected
+            values.update(counters(f'rejected_{name}', parser.reasons))
+        new = {k: v - self._reported.get(k, 0) for k, v in
+               {**rejected, 'bound_violations': ctl.bound_violations}.items()}
+        self._reported = {**rejected, 'bound_violations': ctl.bound_violations}
+        if self.state == 'fault':
+            return ERROR, f'fault: {self.fault_reason}', values
+        if self.state == 'starting':
+            return WARN, 'waiting for inputs (not controlling)', values
+        if new['bound_violations'] > 0:
+            return WARN, f'{new["bound_violations"]} periods with |e| >= rho', values
+        bad = sum(v for k, v in new.items() if k in rejected)
+        if bad:
+            return WARN, f'{bad} messages rejected', values
+        return OK, 'controlling', values
 
     def _idle(self, now: float) -> None:
         """Warn (throttled) when no step has been possible for step_timeout."""
@@ -258,6 +465,7 @@ class ControllerNode(Node):
         entry[name] = sample
         if len(entry) == len(INPUTS):
             # Exactly the offline simulator's t_k = k dt_ns 1e-9 and dt = dt_ns 1e-9.
+            self.timing.mark()
             if not self._step(ns * 1e-9, self.dt, entry):
                 return
             self._answered = ns
@@ -284,7 +492,8 @@ class ControllerNode(Node):
             f'{self.steps} steps ({rate:.1f} Hz); bound violations '
             f'{self.controller.bound_violations}, saturations {self.controller.saturations}, '
             f'repeated stamps {self.repeated}, old stamps {self.ignored}, rejected '
-            f'{rejected or "none"}, unsafe torques {self.unsafe}')
+            f'{rejected or "none"}, unsafe torques {self.unsafe}, faults {self.faults}, '
+            f'resets {self.resets}')
 
 
 def main(args=None) -> int:

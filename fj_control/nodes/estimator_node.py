@@ -7,6 +7,11 @@ advance over the stamp difference (exactly dt_ns in lockstep, where it reproduce
 offline simulator); the first message starts them. A repeated stamp is answered again with
 the estimate already computed for it (a lockstep step published twice); a stamp going
 backwards is ignored with a warning. Works the same free-running and in lockstep.
+
+Restarts: free-running, stamps further apart than ``max_gap`` (the driver or this node was
+away) restart the filters from the sample after the gap, as at start-up, rather than
+integrating one step across the gap; the ``~/reset`` service (std_srvs/Trigger, called by
+the controller when its fault is cleared) restarts them from the next sample.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import time
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
 
 from fj_control.nodes.common import (
     JointStateParser,
@@ -25,6 +31,7 @@ from fj_control.nodes.common import (
     Throttled,
 )
 from fj_control.nodes.common import main as node_main
+from fj_control.nodes.health import counters, Diagnostics, LoopTiming, OK, WARN
 from fj_control.schema import make_component
 from fj_sim.offline import period_ns
 
@@ -52,6 +59,16 @@ class EstimatorNode(Node):
         self.repeated = 0
         self.backwards = 0
         self._warn = Throttled(self.get_logger())
+        self.lockstep = loop.lockstep
+        self.restarts = 0
+        self._restart = False
+        self._reported = 0
+        self.timing = LoopTiming(self, self.NODE_NAME, loop.lockstep, loop.telemetry_period,
+                                 self.dt_ns * 1e-9)
+        self.diagnostics = Diagnostics(self, loop.diagnostics_period, self._status,
+                                       self.timing, hardware_id=loop.link_joint,
+                                       running=lambda: self.updates > 0)
+        self.reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
         self.get_logger().info(f'estimating for joints {self.names} (k = '
                                f'{g["estimator"].filter_constant:g} s)')
 
@@ -80,6 +97,14 @@ class EstimatorNode(Node):
             self._warn('warning', f'joint_states stamp went backwards ({ns} ns after {last} '
                        f'ns): ignored ({self.backwards} so far)')
             return
+        self.timing.mark()
+        if not self.lockstep:
+            self.timing.add(time.time() - ns * 1e-9)
+        if last is not None and not self.lockstep and (
+                self._restart or ns - last > self.params.groups['shell'].max_gap * 1e9):
+            self._restart_filters('reset' if self._restart else
+                                  f'{(ns - last) * 1e-6:.0f} ms gap in joint_states')
+            last = None
         # The first sample only starts the filters; dt is then unused.
         dt = (ns - last) * 1e-9 if last is not None else self.dt_ns * 1e-9
         (q, th), (qd, thd), effort = sample.position, sample.velocity, sample.effort
@@ -94,13 +119,40 @@ class EstimatorNode(Node):
         if self._first_update is None:
             self._first_update = time.monotonic()
 
+    def _restart_filters(self, why: str) -> None:
+        self.estimator = make_component('estimator', self.params.groups)
+        self.restarts += 1
+        self._restart = False
+        self.get_logger().warning(f'filters restarted from the measurement ({why})')
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response
+                  ) -> Trigger.Response:
+        self._restart = True
+        response.success = True
+        response.message = 'filters restart from the next joint state'
+        return response
+
+    def _status(self) -> tuple[int, str, dict]:
+        values = {'updates': self.updates, 'restarts': self.restarts,
+                  'repeated_stamps': self.repeated, 'stamps_backwards': self.backwards,
+                  'rejected_joint_states': self.parse.rejected,
+                  **counters('rejected_joint_states', self.parse.reasons)}
+        new = self.parse.rejected - self._reported
+        self._reported = self.parse.rejected
+        if self.updates == 0:
+            return WARN, 'no joint state yet', values
+        if new:
+            return WARN, f'{new} joint states rejected', values
+        return OK, 'estimating', values
+
     def report(self) -> str:
         """Summarise the number and rate of updates and of ignored messages."""
         wall = time.monotonic() - self._first_update if self._first_update else 0.0
         rate = (self.updates - 1) / wall if wall > 0 else 0.0
         return (
             f'{self.updates} updates ({rate:.1f} Hz); repeated stamps {self.repeated}, '
-            f'stamps backwards {self.backwards}, rejected joint_states {self.parse.rejected}')
+            f'stamps backwards {self.backwards}, rejected joint_states {self.parse.rejected}, '
+            f'filter restarts {self.restarts}')
 
 
 def main(args=None) -> int:

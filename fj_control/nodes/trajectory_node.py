@@ -36,6 +36,7 @@ from fj_control.nodes.common import (
     subscription,
 )
 from fj_control.nodes.common import main as node_main
+from fj_control.nodes.health import Diagnostics, LoopTiming, OK, WARN
 from fj_control.schema import make_component
 from fj_sim.offline import period_ns
 
@@ -58,6 +59,12 @@ class TrajectoryNode(Node):
         self.samples = 0
         self._start_ns: int | None = None
         self._first_wall: float | None = None
+        self.timing = LoopTiming(self, self.NODE_NAME, loop.lockstep, loop.telemetry_period,
+                                 self.dt_ns * 1e-9)
+        self.diagnostics = Diagnostics(self, loop.diagnostics_period, self._status,
+                                       self.timing, hardware_id=loop.link_joint,
+                                       running=lambda: self._start_ns is not None
+                                       or self.lockstep)
         self.command_parser = CommandParser(self, 'torque_command')
         if self.lockstep:
             self.clock_sub = subscription(self, Clock, '/clock', self._on_clock)
@@ -77,6 +84,7 @@ class TrajectoryNode(Node):
             self.trajectory.params = new['trajectory']
 
     def _publish(self, t: float, ns: int) -> None:
+        self.timing.mark()
         yd, yd_rate, yd_acc = self.trajectory.evaluate(t)
         msg = JointState()
         set_stamp(msg.header, ns)
@@ -115,6 +123,13 @@ class TrajectoryNode(Node):
             self._start_ns = now_ns
             self.get_logger().info('reference started')
         self._publish((now_ns - self._start_ns) * 1e-9, now_ns)
+
+    def _status(self) -> tuple[int, str, dict]:
+        values = {'samples': self.samples, 'kind': self.trajectory.params.kind,
+                  'started': self._start_ns is not None or self.lockstep}
+        if not values['started']:
+            return WARN, 'holding y_d(0) until the loop is closed', values
+        return OK, 'publishing', values
 
     def report(self) -> str:
         """Summarise the number and rate of published samples."""

@@ -38,6 +38,7 @@ from std_msgs.msg import Float64
 
 from fj_control.nodes.common import (
     CommandParser,
+    PolledSubscription,
     publisher,
     SchemaParameters,
     set_stamp,
@@ -45,6 +46,7 @@ from fj_control.nodes.common import (
     Throttled,
 )
 from fj_control.nodes.common import main as node_main
+from fj_control.nodes.health import counters, Diagnostics, LoopTiming, OK, WARN
 from fj_control.schema import make_component
 from fj_sim.disturbances import Disturbance
 from fj_sim.offline import period_ns
@@ -80,9 +82,12 @@ class PlantNode(Node):
                                       'run on the /clock this node publishes')
         self.js_pub = publisher(self, JointState, 'joint_states')
         self.truth_pub = publisher(self, JointState, 'disturbance_true')
-        # Free-running, only the latest command matters (depth 1: no backlog of stale ones).
-        self.command_sub = subscription(self, Float64, 'torque_command', self._on_command,
-                                        None if loop.lockstep else 1)
+        # Free-running, only the newest command matters, and only at the tick: it is taken
+        # then (no wake-up per command; depth 1, no backlog of stale ones).
+        self.command_poll = None if loop.lockstep else PolledSubscription(self, Float64,
+                                                                          'torque_command')
+        self.command_sub = (subscription(self, Float64, 'torque_command', self._on_command)
+                            if loop.lockstep else self.command_poll)
         # Statistics (report()).
         self.steps = 0
         self.commands = 0
@@ -96,6 +101,12 @@ class PlantNode(Node):
         self._wall_end: float | None = None
         self.done: Future | None = None
         self._warn_overrun = Throttled(self.get_logger())
+        self.timing = LoopTiming(self, self.NODE_NAME, self.lockstep, loop.telemetry_period,
+                                 self.dt)
+        self._reported = 0
+        self.diagnostics = Diagnostics(self, loop.diagnostics_period, self._status,
+                                       self.timing, hardware_id=loop.link_joint,
+                                       running=lambda: self._wall_start is not None)
         if self.lockstep:
             self.clock_pub = publisher(self, ClockMsg, '/clock')
             shell = g['shell']
@@ -189,6 +200,13 @@ class PlantNode(Node):
         # the stamps t0 + steps dt_ns stay within a period of the clock.
         now = time.monotonic()
         now_ns = self.get_clock().now().nanoseconds
+        taken = self.command_poll.take()
+        if taken is not None:
+            accepted = self.commands
+            self._on_command(taken[0])
+            if self.commands > accepted:
+                # Its age counts from when it arrived, not from this tick.
+                self._command_at = now - max(time.time_ns() - taken[1], 0) * 1e-9
         if self._origin_ns is None:
             self._wall_start = now
             self._origin_ns = now_ns
@@ -197,6 +215,9 @@ class PlantNode(Node):
         due = (now_ns - self._origin_ns) // self.dt_ns - self.steps
         if due <= 0:
             return
+        self.timing.mark()
+        self.timing.add(now - self._command_at if self._command_at is not None
+                        else float('nan'))
         if due > MAX_CATCH_UP:
             # Too far behind (the machine was busy): give up real time for the difference.
             self.overruns += 1
@@ -237,6 +258,7 @@ class PlantNode(Node):
         return missing
 
     def _publish_step(self) -> None:
+        self.timing.mark()
         ns = self.k * self.dt_ns
         js, truth = self._sample(ns)
         clock = ClockMsg()
@@ -313,6 +335,32 @@ class PlantNode(Node):
             return
         self.k += 1
         self._publish_step()
+
+    def _status(self) -> tuple[int, str, dict]:
+        values = {'steps': self.steps, 'commands': self.commands,
+                  'rejected_torque_command': self.bad_commands,
+                  'unexpected_commands': self.unexpected_commands}
+        if not self.lockstep:
+            values.update(zero_torque_periods=self.zero_torque_periods, overruns=self.overruns)
+        values.update(counters('rejected_torque_command', self.command_parser.reasons))
+        new = self.bad_commands - self._reported
+        self._reported = self.bad_commands
+        if self._wall_start is None:
+            return WARN, 'waiting for peers' if self.lockstep else 'not started', values
+        if new:
+            return WARN, f'{new} torque commands rejected', values
+        if not self.lockstep:
+            timeout = self.params.groups['shell'].command_timeout
+            if self._command_at is None or time.monotonic() - self._command_at > timeout:
+                return WARN, f'no torque_command for {timeout:g} s: zero torque', values
+        return OK, 'simulating', values
+
+    def destroy_node(self) -> bool:
+        """Destroy the polled subscription (the node does not know it), then the node."""
+        if self.command_poll is not None:
+            self.command_poll.destroy()
+            self.command_poll = None
+        return super().destroy_node()
 
     def report(self) -> str:
         """Summarise what the node did: periods, achieved rate, commands, problems."""
