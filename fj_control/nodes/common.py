@@ -60,6 +60,8 @@ from fj_control.topics import TOPICS
 WARN_PERIOD_S = 2.0
 #: Longest wait of one spin: how soon a node with nothing to do sees a signal.
 SPIN_TIMEOUT_S = 0.1
+#: At shutdown, time given to DDS to deliver the last loop-timing batch, s.
+FLUSH_WAIT_S = 0.05
 #: A shutdown that takes longer dumps the Python stacks and exits (code 1).
 SHUTDOWN_TIMEOUT_S = 4.0
 
@@ -330,6 +332,9 @@ class SchemaParameters:
                 groups[group] = build(cls, own)
             except ParamsError as exc:
                 raise ParamsError(f'{self.name}: {p}{exc}') from exc
+        # The relations between this node's groups (limits, timeouts), at start-up and on
+        # every change; those between nodes are fj-run's (graph.check_params).
+        graph.check_relations({self.name: groups})
         return groups
 
     def _validate(self, params: Sequence[Parameter]) -> SetParametersResult:
@@ -666,6 +671,9 @@ def main(node_cls: type, args: Sequence[str] | None = None) -> int:
         faulthandler.dump_traceback_later(SHUTDOWN_TIMEOUT_S, exit=True)
         summary = None
         if node is not None:
+            timing = getattr(node, 'timing', None)
+            if timing is not None and rclpy.ok() and timing.flush():
+                time.sleep(FLUSH_WAIT_S)  # let DDS deliver the last batch before the writer goes
             report = getattr(node, 'report', None)
             summary = report() if report is not None else None
             name = node.get_logger().name

@@ -123,6 +123,13 @@ class LoopTiming:
         self._data = data[rows * self.width:]
         self._last_publish = now
 
+    def flush(self) -> bool:
+        """Publish the rows not yet published (at shutdown); return whether there were any."""
+        if len(self._data) < self.width:
+            return False
+        self._publish(time.monotonic())
+        return True
+
     def window(self) -> np.ndarray:
         """Rows published since the last call, as an ``(n, width)`` array."""
         rows = np.asarray(self._window, dtype=float).reshape(-1, self.width)

@@ -85,6 +85,7 @@ from fj_control.bag import (
 from fj_control.bag.metadata import METADATA_FILE
 from fj_control.bag.msgdefs import SEPARATOR
 from fj_control.nodes.common import SchemaParameters, StartupError
+from fj_control.nodes.health import Diagnostics, ERROR, OK, WARN
 from fj_control.recording_params import (
     CLOCK_TOPIC,
     default_output,
@@ -377,6 +378,7 @@ class RecorderNode(Node):
         # keep running when /clock (simulated time) stops.
         self._timer = self.create_timer(POLL_S, self._tick,
                                         clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.diagnostics = Diagnostics(self, self.loop.diagnostics_period, self._status, None)
         self.get_logger().info(
             f'recording to {self.output} ({self.clock_mode} clock); waiting up to '
             f'{self.params.discovery_timeout:g} s for publishers of '
@@ -791,6 +793,22 @@ class RecorderNode(Node):
     def _gaps(self, topic: _Topic) -> int | None:
         """Messages a single publisher sent that never arrived (None: several publishers)."""
         return topic.gaps if topic.publishers <= 1 and not topic.restarts else None
+
+    def _status(self) -> tuple[int, str, dict]:
+        """Level, message and counters for /diagnostics."""
+        topics = self._topics
+        # /diagnostics has a publisher per node: its sequence numbers say nothing of loss.
+        gaps = sum(self._gaps(t) for t in topics if t.name != '/diagnostics')
+        incompatible = sum(t.incompatible for t in topics)
+        values = {'received': sum(t.received for t in topics), 'lost': gaps,
+                  'incompatible_qos_publishers': incompatible,
+                  'output': str(self.output), 'error': self.failed}
+        values.update({f'received_{t.name.lstrip("/")}': t.received for t in topics})
+        if self.failed:
+            return ERROR, f'recording failed: {self.failed}', values
+        if gaps or incompatible:
+            return WARN, f'{gaps} messages lost, {incompatible} incompatible publishers', values
+        return OK, f'recording to {self.output}', values
 
     def _summary_record(self) -> dict[str, str]:
         topics = self._topics
