@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fj_control.params import build, ParamsError
-from fj_control.trajectories import Trajectory, TrajectoryParams
+from fj_control.trajectories import shift_reference, Trajectory, TrajectoryParams
 
 H = 1e-5  # finite-difference step, s
 
@@ -158,3 +158,40 @@ def test_validation_errors():
         build(TrajectoryParams, {'profile': 'cubic'})
     # Mismatched lengths matter only for the kind that uses them.
     TrajectoryParams(kind='sine', amplitudes=(0.1, 0.2), frequencies=(1.0,), phases=())
+
+
+# --- shift_reference -----------------------------------------------------------------------
+
+@pytest.mark.parametrize('dt', [1e-3, -1e-3, 5e-4, 2e-3])
+def test_shift_reference_against_the_exact_sine(dt):
+    # y_d = sin 2t: the second-order step errs by y_d''' dt^3/6 in position (|y_d'''| <= 8)
+    # and by y_d''' dt^2/2 in velocity, to leading order; the Taylor remainder bounds both.
+    worst = 0.0
+    for t in np.linspace(0.0, 3.0, 61):
+        y, v = shift_reference(math.sin(2 * t), 2 * math.cos(2 * t), -4 * math.sin(2 * t), dt)
+        pos_err, vel_err = y - math.sin(2 * (t + dt)), v - 2 * math.cos(2 * (t + dt))
+        assert abs(pos_err) <= 8 * abs(dt) ** 3 / 6 + 1e-15
+        assert abs(vel_err) <= 8 * dt ** 2 / 2 + 1e-15
+        # The leading term itself: -y_d''' dt^3/6 = 8 cos 2t dt^3/6, up to the next order
+        # (|y_d''''| dt^4/24 <= 16 dt^4/24).
+        assert pos_err == pytest.approx(8 * math.cos(2 * t) * dt ** 3 / 6,
+                                        abs=16 * dt ** 4 / 24 + 1e-15)
+        worst = max(worst, abs(pos_err))
+    # The grid passes cos 2t = +-1 (t = 0, pi/2): the bound is reached, about 1.3e-9 rad at
+    # 1 ms, against up to 2e-3 rad for not shifting at all.
+    assert worst == pytest.approx(8 * abs(dt) ** 3 / 6, rel=0.01)
+
+
+def test_shift_reference_is_exact_for_a_quadratic():
+    # y = a + b t + c t^2: no third derivative, so the step is exact (to rounding).
+    a, b, c = 0.3, -1.7, 2.5
+    for t in (0.0, 0.4, 1.9):
+        for dt in (1e-3, -0.25, 3.0):
+            y, v = shift_reference(a + b * t + c * t * t, b + 2 * c * t, 2 * c, dt)
+            s = t + dt
+            assert y == pytest.approx(a + b * s + c * s * s, rel=1e-14, abs=1e-14)
+            assert v == pytest.approx(b + 2 * c * s, rel=1e-14, abs=1e-14)
+
+
+def test_shift_reference_by_zero_is_the_identity():
+    assert shift_reference(0.25, -3.0, 7.0, 0.0) == (0.25, -3.0)
