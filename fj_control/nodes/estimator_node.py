@@ -105,6 +105,9 @@ class EstimatorNode(Node):
             self._restart_filters('reset' if self._restart else
                                   f'{(ns - last) * 1e-6:.0f} ms gap in joint_states')
             last = None
+        elif last is None:
+            # The first sample starts the filters anyway: a reset asked before it is done.
+            self._restart = False
         # The first sample only starts the filters; dt is then unused.
         dt = (ns - last) * 1e-9 if last is not None else self.dt_ns * 1e-9
         (q, th), (qd, thd), effort = sample.position, sample.velocity, sample.effort

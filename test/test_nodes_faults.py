@@ -1,0 +1,441 @@
+"""
+Fault latch, reset and restarts of the real controller and estimator nodes, in-process.
+
+The nodes are built in this process (the approach of test_fuzz_handlers, whose helpers are
+used) and driven by calling their subscription handlers and the controller's watchdog
+directly. The controller's steady clock is a fake (``time.monotonic`` as the controller
+module sees it), advanced one control period per sample, with the watchdog run every
+:data:`WATCH_FREE_S` of fake time as its timer would: every deadline is then exact. Stamps
+are real wall-clock times (the parsers check them against the system clock).
+
+What is checked against independent facts: the latch deadline from ``input_timeout`` and
+the watchdog period; zero torque in fault; rho(0) from the ``rho0`` parameter; the
+estimator's restart against a freshly built core estimator fed the same sample; the
+bound-violation count against the published error and bound.
+"""
+
+import math
+import time
+import types
+
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+from test_fuzz_handlers import build, Capture
+
+from fj_control.nodes import controller_node
+from fj_control.nodes.common import set_stamp
+from fj_control.nodes.controller_node import ControllerNode, WATCH_FREE_S
+from fj_control.nodes.estimator_node import EstimatorNode
+from fj_control.nodes.health import ERROR, WARN
+from fj_control.schema import make_component
+
+LINK, MOTOR = 'fj_link', 'fj_motor'
+DT = 1e-3
+#: Stamps start this far in the past, and may be up to this old (stamp_max_age below).
+PAST_NS = 10 * 10**9
+CONTROLLER = dict(warmup=0.0, stamp_max_age=60.0, executor='single_threaded')
+
+
+@pytest.fixture(scope='module')
+def ros():
+    rclpy.init()
+    yield
+    rclpy.shutdown()
+
+
+def joint_state(stamp, q=0.0, th=0.0, qd=0.0, thd=0.0, tau=0.0):
+    msg = JointState()
+    set_stamp(msg.header, stamp)
+    msg.name = [LINK, MOTOR]
+    msg.position, msg.velocity, msg.effort = [q, th], [qd, thd], [0.0, tau]
+    return msg
+
+
+def reference(stamp, y=0.0, v=0.0, a=0.0):
+    msg = JointState()
+    set_stamp(msg.header, stamp)
+    msg.name = [LINK]
+    msg.position, msg.velocity, msg.effort = [y], [v], [a]
+    return msg
+
+
+def estimate(stamp):
+    msg = JointState()
+    set_stamp(msg.header, stamp)
+    msg.name = [LINK, MOTOR]
+    msg.effort = [0.0, 0.0]
+    return msg
+
+
+class Rig:
+    """A controller node on a fake steady clock, with its outputs captured."""
+
+    def __init__(self, monkeypatch, **params):
+        self.now = 100.0
+        fake = types.SimpleNamespace(monotonic=lambda: self.now, time=time.time,
+                                     time_ns=time.time_ns)
+        monkeypatch.setattr(controller_node, 'time', fake)
+        self.node = build(ControllerNode, **{**CONTROLLER, **params})
+        self.torques = Capture(self.node, 'torque_command').messages
+        self.bounds = Capture(self.node, 'performance_bound').messages
+        self.errors = Capture(self.node, 'tracking_error').messages
+        self.diagnostics = Capture(self.node, 'diagnostics').messages
+        self.stamp = self.js_stamp = time.time_ns() - PAST_NS
+        self.next_watch = self.now + WATCH_FREE_S
+        self.handle = self.node._handlers
+        self.timeout = self.node.params.groups['shell'].input_timeout
+
+    def step(self, q=0.0, inputs=('reference', 'disturbance_estimate', 'joint_states'),
+             repeat_js=False):
+        """One period: advance the clocks, deliver ``inputs`` (joint state last), watchdog."""
+        self.now += DT
+        self.stamp += int(DT * 1e9)
+        if not repeat_js:
+            self.js_stamp = self.stamp
+        if 'reference' in inputs:
+            self.handle['reference'](reference(self.stamp))
+        if 'disturbance_estimate' in inputs:
+            self.handle['disturbance_estimate'](estimate(self.stamp))
+        if 'joint_states' in inputs:
+            self.handle['joint_states'](joint_state(self.js_stamp, q=q))
+        while self.now >= self.next_watch:
+            self.node._watch_free()
+            self.next_watch += WATCH_FREE_S
+
+    def run(self, n, **kwargs):
+        for _ in range(n):
+            self.step(**kwargs)
+
+    def until(self, predicate, limit=1000, **kwargs):
+        """Step until ``predicate()``; return the fake time then (AssertionError if never)."""
+        for _ in range(limit):
+            self.step(**kwargs)
+            if predicate():
+                return self.now
+        raise AssertionError('condition never reached')
+
+    def reset(self):
+        return self.node._on_reset(Trigger.Request(), Trigger.Response())
+
+    def status(self):
+        """Publish the diagnostics now; return (level, message, values)."""
+        self.node.diagnostics.publish()
+        status, = self.diagnostics[-1].status
+        return status.level, status.message, {kv.key: kv.value for kv in status.values}
+
+    def rho0(self):
+        return self.node.params.groups['performance'].initial_bound
+
+
+@pytest.fixture
+def rig(ros, monkeypatch):
+    rigs = []
+
+    def make(**params):
+        rigs.append(Rig(monkeypatch, **params))
+        return rigs[-1]
+
+    yield make
+    for r in rigs:
+        r.node.destroy_node()
+
+
+# --- stale inputs ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize('stale', ['reference', 'disturbance_estimate', 'joint_states'])
+def test_stale_input_latches_within_input_timeout(rig, stale):
+    r = rig()
+    r.run(30)
+    assert r.node.state == 'controlling' and len(r.torques) == 30
+    last = r.now  # the stale input's newest sample arrived now
+    others = tuple(n for n in controller_node.INPUTS if n != stale)
+    # A stale joint state means nothing arrives to be answered: only the watchdog sees it.
+    latched = r.until(lambda: r.node.state == 'fault', inputs=others)
+    assert last + r.timeout < latched <= last + r.timeout + WATCH_FREE_S + DT
+    assert r.node.faults == 1 and stale in r.node.fault_reason
+    assert 'stale input' in r.node.fault_reason
+    n = len(r.torques)
+    # From the latch on: zero torque on every joint state and on every watchdog tick,
+    # even while all inputs are fresh again.
+    r.run(20, inputs=others)
+    r.run(20)
+    zeros = r.torques[n - 1:]
+    assert len(zeros) >= 1 + 40 * DT / WATCH_FREE_S
+    assert all(m.data == 0.0 and math.copysign(1, m.data) == 1 for m in zeros)
+    assert r.node.state == 'fault'  # no auto reset by default
+    level, message, values = r.status()
+    assert level == ERROR and message.startswith('fault: stale input') and stale in message
+    assert values['state'] == 'fault' and values['fault'] == 'true'
+    assert values['faults'] == '1' and values['resets'] == '0'
+
+
+def test_repeated_joint_state_is_not_fresh(rig):
+    r = rig()
+    r.run(10)
+    steps = r.node.steps
+    last = r.now
+    # The driver keeps publishing its last sample: nothing new to answer, and stale.
+    latched = r.until(lambda: r.node.state == 'fault', repeat_js=True)
+    assert r.node.steps == steps
+    assert last + r.timeout < latched <= last + r.timeout + WATCH_FREE_S + DT
+    assert 'joint_states' in r.node.fault_reason
+    assert 'reference' not in r.node.fault_reason
+    # Nor does it count as fresh for a reset.
+    r.run(5, repeat_js=True)
+    response = r.reset()
+    assert not response.success and 'joint_states' in response.message
+    assert r.node.state == 'fault'
+
+
+# --- reset ----------------------------------------------------------------------------------
+
+def test_reset_refused_while_stale_then_accepted(rig):
+    r = rig()
+    r.run(150)
+    assert r.bounds[-1].data < 0.5 * r.rho0()  # rho has moved well away from rho(0)
+    r.until(lambda: r.node.state == 'fault', inputs=('disturbance_estimate', 'joint_states'))
+    start_time = r.node.controller.start_time
+    r.run(5, inputs=('disturbance_estimate', 'joint_states'))
+    response = r.reset()
+    assert not response.success
+    assert 'reference' in response.message
+    assert 'joint_states' not in response.message
+    assert 'disturbance_estimate' not in response.message
+    assert r.node.state == 'fault' and r.node.resets == 0
+    assert r.node.controller.start_time == start_time
+    # Fresh again (a new reference sample): still latched until asked.
+    r.run(3)
+    assert r.node.state == 'fault'
+    n_bounds = len(r.bounds)
+    response = r.reset()
+    assert response.success, response.message
+    assert r.node.state == 'starting' and r.node.resets == 1
+    assert r.node.controller.start_time is None
+    # The next joint state starts the controller again: t = 0 of rho.
+    steps = r.node.steps
+    r.step()
+    assert r.node.steps == steps + 1
+    assert r.node.state == 'controlling'
+    assert len(r.bounds) == n_bounds + 1
+    assert r.bounds[-1].data == r.rho0()
+    level, _, values = r.status()
+    assert values['faults'] == '1' and values['resets'] == '1' and values['fault'] == 'false'
+    assert level != ERROR
+
+
+def test_reset_without_a_fault_changes_nothing(rig):
+    r = rig()
+    r.run(5)
+    response = r.reset()
+    assert response.success and 'no fault' in response.message
+    assert r.node.state == 'controlling' and r.node.resets == 0
+
+
+def test_reset_asks_the_estimator_to_restart(rig):
+    r = rig()
+    estimator = build(EstimatorNode)
+    executor = SingleThreadedExecutor()
+    for n in (r.node, estimator):
+        executor.add_node(n)
+    try:
+        r.run(5)
+        r.until(lambda: r.node.state == 'fault', inputs=('disturbance_estimate',
+                                                        'joint_states'))
+        r.step()
+        deadline = time.monotonic() + 10.0
+        while not r.node.estimator_reset.service_is_ready() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        assert r.node.estimator_reset.service_is_ready()
+        assert not estimator._restart
+        assert r.reset().success
+        deadline = time.monotonic() + 10.0
+        while not estimator._restart and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        assert estimator._restart, 'the estimator never got the reset request'
+    finally:
+        executor.shutdown()
+        estimator.destroy_node()
+
+
+def test_fault_auto_reset(rig):
+    auto = 0.03
+    r = rig(fault_auto_reset=auto)
+    r.run(10)
+    r.until(lambda: r.node.state == 'fault', inputs=('disturbance_estimate', 'joint_states'))
+    # Stale inputs keep it latched however long.
+    r.run(100, inputs=('disturbance_estimate', 'joint_states'))
+    assert r.node.state == 'fault'
+    fresh = r.now + DT  # the next step brings a new reference: all fresh from then on
+    cleared = r.until(lambda: r.node.state != 'fault')
+    # The watchdog starts counting at its first tick with fresh inputs, and clears at the
+    # first tick `auto` after that.
+    assert fresh + auto <= cleared <= fresh + auto + 2 * WATCH_FREE_S + DT
+    assert r.node.resets == 1
+    r.step()
+    assert r.node.state == 'controlling' and r.bounds[-1].data == r.rho0()
+
+
+# --- initial error --------------------------------------------------------------------------
+
+@pytest.mark.parametrize('method, q, state', [
+    ('ppc', 1.0, 'fault'),           # |e(0)| = rho(0): not inside
+    ('ppc', -1.5, 'fault'),
+    ('ppc', 0.999, 'controlling'),
+    ('pd', 1.5, 'controlling'),      # PD has no bound to start inside
+])
+def test_initial_error_outside_rho0(rig, method, q, state):
+    r = rig(method=method)
+    assert r.rho0() == 1.0
+    r.step(q=q)
+    assert r.node.state == state
+    if state == 'fault':
+        assert 'initial error' in r.node.fault_reason and r.node.steps == 0
+        r.run(10, q=q)
+        assert r.torques and all(m.data == 0.0 for m in r.torques)
+        level, message, _ = r.status()
+        assert level == ERROR and 'initial error' in message
+    else:
+        assert r.node.steps == 1 and r.node.faults == 0
+
+
+# --- diagnostics counters -------------------------------------------------------------------
+
+def test_diagnostics_counters(rig):
+    r = rig()
+    r.run(5)
+    bad_ref = reference(r.stamp, y=math.nan)
+    r.handle['reference'](bad_ref)
+    missing = reference(r.stamp)
+    missing.name = ['elbow']
+    r.handle['reference'](missing)
+    for _ in range(2):
+        bad_js = joint_state(r.stamp)
+        bad_js.velocity = [0.0]
+        r.handle['joint_states'](bad_js)
+    level, message, values = r.status()
+    assert level == WARN and message == '4 messages rejected'
+    assert values['rejected_reference'] == '2'
+    assert values['rejected_reference_non-finite_value'] == '1'
+    assert values['rejected_reference_missing_joint'] == '1'
+    assert values['rejected_joint_states'] == '2'
+    assert values['rejected_joint_states_wrong_array_length'] == '2'
+    assert values['rejected_disturbance_estimate'] == '0'
+    # Counts since the last report raise the level; the totals stay in the values.
+    level, message, values = r.status()
+    assert level != WARN or 'rejected' not in message
+    assert values['rejected_reference'] == '2'
+    # Leave the bound for three periods (|e| = 5 rad >> rho).
+    first = len(r.errors)
+    r.run(3, q=5.0)
+    r.run(5)
+    outside = sum(abs(e.data) >= b.data for e, b in zip(r.errors[first:], r.bounds[first:]))
+    assert outside == 3
+    level, message, values = r.status()
+    assert level == WARN and message == '3 periods with |e| >= rho'
+    assert values['bound_violations'] == '3'
+    r.until(lambda: r.node.state == 'fault', inputs=('disturbance_estimate', 'joint_states'))
+    r.step()
+    assert r.reset().success
+    _, _, values = r.status()
+    assert values['faults'] == '1' and values['resets'] == '1'
+    assert values['bound_violations'] == '3'
+
+
+# --- estimator ------------------------------------------------------------------------------
+
+def sample(k):
+    """Return a varied joint state, (q, qd, th, thd, tau), for sample ``k``."""
+    t = k * DT
+    return (0.3 * math.sin(2 * t), 0.6 * math.cos(2 * t), 0.31 * math.sin(2 * t + 0.1),
+            0.62 * math.cos(2 * t + 0.1), 5.0 * math.sin(3 * t))
+
+
+class EstimatorRig:
+    """An estimator node fed samples at given stamps, and core estimators to compare with."""
+
+    def __init__(self, **params):
+        self.node = build(EstimatorNode, stamp_max_age=60.0, **params)
+        self.out = Capture(self.node, 'disturbance_estimate').messages
+        self.base = time.time_ns() - PAST_NS
+
+    def feed(self, k):
+        q, qd, th, thd, tau = sample(k)
+        self.node._on_joint_state(joint_state(self.base + k * 1_000_000, q=q, th=th, qd=qd,
+                                              thd=thd, tau=tau))
+        return tuple(self.out[-1].effort)
+
+    def core(self):
+        return make_component('estimator', self.node.params.groups)
+
+
+def core_update(estimator, k, dt):
+    return estimator.update(*sample(k), dt)
+
+
+@pytest.fixture
+def estimator_rig(ros):
+    rigs = []
+
+    def make(**params):
+        rigs.append(EstimatorRig(**params))
+        return rigs[-1]
+
+    yield make
+    for r in rigs:
+        r.node.destroy_node()
+
+
+@pytest.mark.parametrize('gap_ms, restart', [(150, True), (50, False)])
+def test_estimator_gap_restart(estimator_rig, gap_ms, restart):
+    r = estimator_rig()
+    assert r.node.params.groups['shell'].max_gap == 0.1
+    continued = r.core()
+    for k in range(40):
+        got = r.feed(k)
+        assert got == pytest.approx(core_update(continued, k, DT), rel=1e-12, abs=1e-12)
+    k = 39 + gap_ms
+    got = r.feed(k)
+    across = core_update(continued, k, gap_ms * 1e-3)
+    fresh = r.core()
+    first = core_update(fresh, k, DT)  # dt of a first sample is unused
+    assert r.node.restarts == int(restart)
+    if restart:
+        assert got == pytest.approx(first, rel=1e-12, abs=1e-12)
+        # Not what integrating across the gap gives: the test can tell the two apart.
+        assert got != pytest.approx(across, rel=1e-3, abs=1e-3)
+        ref = fresh
+    else:
+        assert got == pytest.approx(across, rel=1e-12, abs=1e-12)
+        ref = continued
+    # And from there on the filters simply continue.
+    for j in range(k + 1, k + 5):
+        assert r.feed(j) == pytest.approx(core_update(ref, j, DT), rel=1e-12, abs=1e-12)
+    assert r.node.restarts == int(restart)
+
+
+def test_estimator_reset_service(estimator_rig):
+    r = estimator_rig()
+    for k in range(30):
+        r.feed(k)
+    response = r.node._on_reset(Trigger.Request(), Trigger.Response())
+    assert response.success
+    fresh = r.core()
+    assert r.feed(30) == pytest.approx(core_update(fresh, 30, DT), rel=1e-12, abs=1e-12)
+    assert r.node.restarts == 1
+    for k in range(31, 35):
+        assert r.feed(k) == pytest.approx(core_update(fresh, k, DT), rel=1e-12, abs=1e-12)
+    assert r.node.restarts == 1
+
+
+def test_estimator_reset_before_the_first_sample(estimator_rig):
+    # The first sample starts the filters anyway: the reset is used up by it, and the
+    # second sample must not start them again.
+    r = estimator_rig()
+    assert r.node._on_reset(Trigger.Request(), Trigger.Response()).success
+    core = r.core()
+    for k in range(5):
+        assert r.feed(k) == pytest.approx(core_update(core, k, DT), rel=1e-12, abs=1e-12)
+    assert r.node.restarts == 0
