@@ -301,6 +301,25 @@ def test_initial_error_outside_rho0(rig, method, q, state):
         assert r.node.steps == 1 and r.node.faults == 0
 
 
+@pytest.mark.parametrize('q, velocity, state', [
+    (1.0015, 2.0, 'controlling'),  # y_d(stamp) = 0.002: |e(0)| = 0.9995
+    (0.9995, -2.0, 'fault'),       # y_d(stamp) = -0.002: |e(0)| = 1.0015
+])
+def test_initial_error_uses_the_reference_at_the_joint_states_stamp(rig, q, velocity, state):
+    # The reference was sampled a period before the joint state: e(0) is the error the law
+    # sees, against y_d moved to the joint state's stamp (not the raw sample's y_d = 0).
+    r = rig()
+    r.now += DT
+    r.handle['disturbance_estimate'](estimate(r.stamp))
+    r.handle['reference'](reference(r.stamp - 1_000_000, y=0.0, v=velocity))
+    r.handle['joint_states'](joint_state(r.stamp, q=q))
+    assert r.node.state == state
+    if state == 'controlling':
+        assert r.errors[-1].data == pytest.approx(q - 1e-3 * velocity, abs=1e-12)
+        assert abs(r.errors[-1].data) < r.bounds[-1].data == r.rho0()
+        assert r.node.controller.bound_violations == 0
+
+
 # --- diagnostics counters -------------------------------------------------------------------
 
 def test_diagnostics_counters(rig):

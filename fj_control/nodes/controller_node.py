@@ -215,14 +215,9 @@ class ControllerNode(Node):
     # --- the control step -------------------------------------------------------------------
 
     def _step(self, t: float, dt: float, inputs: dict[str, JointSample]) -> bool:
-        js, ref = inputs['joint_states'], inputs['reference']
-        est = inputs['disturbance_estimate']
+        js, est = inputs['joint_states'], inputs['disturbance_estimate']
         (q, th), (qd, thd) = js.position, js.velocity
-        yd, yd_rate = ref.position[0], ref.velocity[0]
-        if ref.stamp_ns != js.stamp_ns:
-            # y_d'' is optional in the reference (effort may be empty): then a first-order step.
-            yd, yd_rate = shift_reference(yd, yd_rate, ref.effort[0] if ref.effort else 0.0,
-                                          (js.stamp_ns - ref.stamp_ns) * 1e-9)
+        yd, yd_rate = _reference_at(inputs['reference'], js.stamp_ns)
         try:
             tau = self.controller.step(t, q, qd, th, thd, yd, yd_rate,
                                        est.effort[0], est.effort[1], dt)
@@ -302,7 +297,8 @@ class ControllerNode(Node):
         warmup = self.params.groups['shell'].warmup
         if now - self._ready_since < warmup:
             return False
-        error = js.position[0] - latest['reference'].position[0]
+        # e(0) as the first step will see it: y_d at the joint state's stamp.
+        error = js.position[0] - _reference_at(latest['reference'], js.stamp_ns)[0]
         rho0 = self.controller.performance.evaluate(0.0)[0]
         if self.controller.params.method != 'pd' and not abs(error) < rho0:
             self._latch(f'initial error |e(0)| = {abs(error):.6g} rad is not inside rho(0) = '
@@ -494,6 +490,16 @@ class ControllerNode(Node):
             f'repeated stamps {self.repeated}, old stamps {self.ignored}, rejected '
             f'{rejected or "none"}, unsafe torques {self.unsafe}, faults {self.faults}, '
             f'resets {self.resets}')
+
+
+def _reference_at(ref: JointSample, stamp_ns: int) -> tuple[float, float]:
+    """Return ``(y_d, y_d')`` of the reference sample moved to ``stamp_ns``."""
+    yd, yd_rate = ref.position[0], ref.velocity[0]
+    if ref.stamp_ns == stamp_ns:
+        return yd, yd_rate
+    # y_d'' is optional in the reference (effort may be empty): then a first-order step.
+    return shift_reference(yd, yd_rate, ref.effort[0] if ref.effort else 0.0,
+                           (stamp_ns - ref.stamp_ns) * 1e-9)
 
 
 def main(args=None) -> int:
