@@ -15,7 +15,7 @@ difference of the stamps used (1/rate_hz while the driver holds its rate, the tr
 when a sample is late or skipped: taking 1/rate_hz for a longer interval loses the bound).
 Triggering on the message rather than on a timer of its own takes the timer's phase (up to
 a period) out of the loop delay and a wake-up per period out of the CPU cost. Nothing is
-published while an input is missing or older than ``step_timeout`` (warned about), nor
+published while an input is missing or older than ``input_timeout`` (warned about), nor
 before every input has been arriving, and ``torque_command`` has had a subscriber, for
 ``warmup`` s: the start-up transient is the most sensitive part of a run, and processes
 still starting make it irregular. A watchdog timer (:data:`WATCH_FREE_S`) detects inputs
@@ -284,7 +284,9 @@ class ControllerNode(Node):
         if js is not None and self._last_ns is not None and js.stamp_ns <= self._last_ns:
             self._idle(now)
             return False
-        timeout = self.params.groups['loop'].step_timeout
+        # Fresh by the same rule that latches a fault once controlling: starting with an input
+        # older than input_timeout would only latch one at the next joint state.
+        timeout = self.params.groups['shell'].input_timeout
         missing = [n for n in INPUTS if n not in latest]
         stale = [n for n in INPUTS if n in self._received and now - self._received[n] > timeout]
         if missing or stale or self.torque_pub.get_subscription_count() == 0:
