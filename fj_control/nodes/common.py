@@ -146,8 +146,10 @@ class PolledSubscription:
     of a Python executor costs about 60 us here (README, Performance). rclpy has no public
     way to keep an entity out of an executor (the events executor ignores callback groups),
     so the subscription is created by the node and then removed from the node's list of
-    subscriptions, which both executors read; it is destroyed by :meth:`destroy`. History
-    depth 1: only the newest message is kept.
+    subscriptions, which both executors read; it is destroyed by :meth:`destroy` (with the
+    events executor its DDS reader stays matched until the executor shuts down: destroy
+    polls at node shutdown, as the nodes do). History depth 1: only the newest message is
+    kept.
     """
 
     def __init__(self, node: Node, msg_type: Any, topic: str):
