@@ -798,7 +798,7 @@ class RecorderNode(Node):
         """Level, message and counters for /diagnostics."""
         topics = self._topics
         # /diagnostics has a publisher per node: its sequence numbers say nothing of loss.
-        gaps = sum(self._gaps(t) for t in topics if t.name != '/diagnostics')
+        gaps = sum(self._gaps(t) or 0 for t in topics if t.name != '/diagnostics')
         incompatible = sum(t.incompatible for t in topics)
         values = {'received': sum(t.received for t in topics), 'lost': gaps,
                   'incompatible_qos_publishers': incompatible,
