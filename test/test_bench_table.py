@@ -10,13 +10,19 @@ from __future__ import annotations
 import json
 import re
 
+import numpy as np
+import pytest
+
 from fj_control.cli.bench import (
     bench_environment,
+    drift,
     figure,
     format_table,
     graph_figures,
     recording_loss,
+    rss_growth,
     side_by_side,
+    windows,
 )
 
 
@@ -95,3 +101,33 @@ def test_bench_environment_is_set_whatever_the_caller_has():
     assert env['RMW_IMPLEMENTATION'] == 'rmw_fastrtps_cpp'
     own = bench_environment({'ROS_DOMAIN_ID': '7', 'PATH': '/usr/bin'})['ROS_DOMAIN_ID']
     assert 1 <= int(own) <= 100
+
+
+def test_soak_rss_growth_from_given_samples():
+    # RSS in KiB every 10 s: start-up growth before the warm-up, then +1 MiB over 120 s.
+    samples = [(0.0, 10240), (10.0, 51200), (20.0, 61440), (80.0, 61952), (140.0, 62464)]
+    g = rss_growth(samples, warmup=15.0)
+    assert g['start_mib'] == 60.0 and g['end_mib'] == 61.0 and g['span_s'] == 120.0
+    assert g['growth_mib'] == 1.0 and g['mib_per_min'] == 0.5
+    assert rss_growth(samples, warmup=100.0) is None  # one sample left: no growth
+
+
+def test_soak_windows_and_drift_from_given_periods():
+    # 1 kHz for 60 s, then 2 ms periods for 60 s, then 30 s more (a short last window is
+    # kept only if at least half a window long).
+    period = np.concatenate([np.full(60000, 1e-3), np.full(30000, 2e-3), np.full(15000, 2e-3)])
+    time = 1000.0 + np.cumsum(period)
+    latency = np.where(time < 1060.0, 1e-3, 3e-3)
+    series = windows({'time': time, 'period': period, 'latency': latency}, 1e-3, 60.0)
+    assert [w['start_s'] for w in series] == [0.0, 60.0]
+    assert series[0]['rate_hz'] == pytest.approx(1000.0, rel=1e-3)
+    assert series[1]['rate_hz'] == pytest.approx(500.0, rel=1e-3)
+    first, last, diff = drift(series, 'rate_hz')
+    assert diff == pytest.approx(-500.0, rel=1e-3) and first > last
+    assert drift(series, 'latency_p99')[2] == pytest.approx(2e-3)
+    # Rows before ``start`` are left out: from 30 s on, the first window is 30 s at 1 kHz
+    # and 30 s at 500 Hz, 45,000 periods in 60 s.
+    late = windows({'time': time, 'period': period}, 1e-3, 60.0, start=1030.0)
+    assert late[0]['periods'] == pytest.approx(45000, abs=2)
+    assert late[0]['rate_hz'] == pytest.approx(750.0, rel=1e-3)
+    assert drift([], 'rate_hz') == (None, None, None)

@@ -19,6 +19,11 @@ Sections (``fj-bench [SECTION ...]``, default all that need no DDS: core offline
   ``fj-simulate`` of the same config over the same controlled time;
 - ``lockstep``: steps per second of ``fj-run --lockstep --duration S`` (``--lockstep-duration``,
   5 s), recorded (the plant's loop_timing rate);
+- ``soak`` (not in CI): the same graph free-running for ``--soak-duration`` (600 s),
+  recorded: each node process's RSS (``/proc/<pid>/status`` VmRSS) every
+  ``--soak-interval`` s, its growth from the end of the warm-up to the end (MiB, MiB/min),
+  and per ``--soak-window`` (60 s) window of the bag's ``loop_timing`` the rate, period p99
+  and latency p99 of every node, with the drift (last window minus first);
 - ``recorder``: the highest message rate the recorder sustains with zero loss: a load
   publisher (:mod:`fj_control.cli.bench_publisher`) on 8 topics at increasing rates.
 
@@ -485,6 +490,206 @@ def bench_recorder(args: argparse.Namespace) -> list[Figure]:
     return out
 
 
+# -- the soak ------------------------------------------------------------------------------
+
+def node_pids(parent: int, proc: Path = Path('/proc')) -> dict[str, int]:
+    """Return ``node name -> pid`` of the children of ``parent`` (fj-run) from /proc."""
+    out = {}
+    for entry in proc.iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / 'stat').read_text()
+            cmd = (entry / 'cmdline').read_bytes().split(b'\0')
+        except OSError:
+            continue  # exited meanwhile
+        # Field 4 is the parent pid; the command name (field 2) may hold spaces.
+        if int(stat.rsplit(')', 1)[1].split()[1]) != parent:
+            continue
+        for arg in cmd:
+            if arg.startswith(b'__node:='):
+                out[arg.split(b'=', 1)[1].decode()] = int(entry.name)
+    return out
+
+
+def rss_kib(pid: int, proc: Path = Path('/proc')) -> int | None:
+    """VmRSS of a process in KiB (None once it is gone)."""
+    try:
+        for line in (proc / str(pid) / 'status').read_text().splitlines():
+            if line.startswith('VmRSS:'):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def rss_growth(samples: Sequence[tuple[float, float]], warmup: float) -> dict[str, Any] | None:
+    """
+    RSS growth of one process from ``(t s, RSS KiB)`` samples, ignoring the first ``warmup`` s.
+
+    Start is the first sample at or after ``warmup``, end the last: growth in MiB and MiB
+    per minute over that span (None with fewer than two samples after the warm-up).
+    """
+    kept = [(t, r) for t, r in samples if t >= warmup]
+    if len(kept) < 2 or kept[-1][0] <= kept[0][0]:
+        return None
+    (t0, r0), (t1, r1) = kept[0], kept[-1]
+    growth = (r1 - r0) / 1024.0
+    return {'start_mib': r0 / 1024.0, 'end_mib': r1 / 1024.0, 'growth_mib': growth,
+            'mib_per_min': growth / ((t1 - t0) / 60.0), 'span_s': t1 - t0}
+
+
+def windows(columns: Mapping[str, Any], nominal_period: float | None, window_s: float,
+            start: float | None = None) -> list[dict[str, Any]]:
+    """
+    Loop-timing statistics per window of ``window_s`` s of the ``time`` column.
+
+    Windows start at ``start`` (default the first row; rows before it are left out); a last
+    window shorter than half a window is left out (too few periods to compare). Each entry is
+    :func:`fj_control.loop_metrics.loop_timing_statistics` plus ``start_s`` (from ``start``).
+    """
+    import numpy as np
+
+    from fj_control.loop_metrics import loop_timing_statistics
+    t = np.asarray(columns['time'], dtype=float)
+    if t.size == 0:
+        return []
+    t0 = float(t[0]) if start is None else start
+    out = []
+    k = 0
+    while t0 + (k + 0.5) * window_s <= t[-1]:
+        mask = (t >= t0 + k * window_s) & (t < t0 + (k + 1) * window_s)
+        stats = loop_timing_statistics(
+            {c: np.asarray(v, dtype=float)[mask] for c, v in columns.items()}, nominal_period)
+        out.append({'start_s': k * window_s, **stats})
+        k += 1
+    return out
+
+
+def drift(series: Sequence[Mapping[str, Any]], key: str) -> tuple[Any, Any, Any]:
+    """``(first, last, last - first)`` of ``key`` over windows (Nones where not measured)."""
+    values = [w.get(key) for w in series]
+    if not values or values[0] is None or values[-1] is None:
+        return (values[0] if values else None), (values[-1] if values else None), None
+    return values[0], values[-1], values[-1] - values[0]
+
+
+#: Per-window figures of the soak: (key in the statistics, label, scale to the unit).
+SOAK_KEYS = (('rate_hz', 'rate, Hz', 1.0), ('period_p99', 'period p99, ms', 1e3),
+             ('latency_p99', 'latency p99, ms', 1e3))
+
+
+def soak_figures(rss: Mapping[str, Sequence[tuple[float, float]]], warmup: float,
+                 timing: Mapping[str, Sequence[Mapping[str, Any]]]) -> list[Figure]:
+    """
+    Figures of a soak: RSS growth per node, and rate/period/latency per window with drift.
+
+    Parameters
+    ----------
+    rss
+        Node -> ``(t s since the start, RSS KiB)`` samples.
+    warmup
+        Seconds of samples left out of the growth (start-up allocations).
+    timing
+        Node -> :func:`windows` of its loop timing.
+
+    """
+    label = 'soak'
+    out: list[Figure] = []
+    for node, samples in rss.items():
+        g = rss_growth(samples, warmup)
+        shown = None if g is None else (f'{g["start_mib"]:.1f} -> {g["end_mib"]:.1f} MiB: '
+                                        f'{g["growth_mib"]:+.2f} MiB, '
+                                        f'{g["mib_per_min"]:+.3f} MiB/min')
+        out.append(figure(label, f'{node}: RSS after warm-up -> end', None, shown=shown))
+        out.append(figure(label, f'{node}: RSS growth, MiB/min',
+                          None if g is None else g['mib_per_min']))
+    for node, series in timing.items():
+        for w in series:
+            cells = []
+            for key, name, scale in SOAK_KEYS:
+                if w.get(key) is not None:
+                    cells.append(f'{name.split(",")[0]} {scale * w[key]:.4g}')
+            out.append(figure(label, f'{node}: window {w["start_s"]:.0f} s', None,
+                              shown=', '.join(cells) or None))
+        for key, name, scale in SOAK_KEYS:
+            first, last, diff = drift(series, key)
+            if first is None and last is None:
+                continue
+            shown = (None if diff is None else
+                     f'{scale * first:.4g} -> {scale * last:.4g} ({scale * diff:+.3g})')
+            out.append(figure(label, f'{node}: {name} drift, last window - first', None,
+                              shown=shown))
+    return out
+
+
+@section('soak')
+def bench_soak(args: argparse.Namespace) -> list[Figure]:
+    """Run the free-running graph for ``--soak-duration``; memory and timing drift."""
+    from fj_control.analyze.cdr import decode_timing
+    from fj_control.analyze.load import read_topics
+    from fj_control.bag import open_bag
+    from fj_control.schema import load_node
+    files = args.soak_params or [str(config_dir() / 'default.yaml')]
+    nominal = 1.0 / load_node(files, 'controller')['loop'].rate_hz
+    keep = Path(args.keep) if args.keep else None
+    with tempfile.TemporaryDirectory(prefix='fj-bench-') as tmp:
+        base = keep or Path(tmp)
+        base.mkdir(parents=True, exist_ok=True)
+        record, log = base / 'soak', base / 'soak.log'
+        with open(log, 'wb') as out:
+            run = subprocess.Popen(_module('fj_control.cli.run', *files, '--duration',
+                                           f'{args.soak_duration:g}', '--record', str(record)),
+                                   env=bench_environment(), stdout=out,
+                                   stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            start = time.monotonic()
+            rss: dict[str, list[tuple[float, float]]] = {}
+            pids: dict[str, int] = {}
+            while run.poll() is None:
+                # Nodes are looked up until all are there (they start one after another).
+                if len(pids) < len(GRAPH_NODES):
+                    pids.update(node_pids(run.pid))
+                now = time.monotonic() - start
+                for node, pid in pids.items():
+                    kib = rss_kib(pid)
+                    if kib is not None:
+                        rss.setdefault(node, []).append((now, kib))
+                try:
+                    run.wait(timeout=args.soak_interval)
+                except subprocess.TimeoutExpired:
+                    pass
+        if not (record / 'metadata.yaml').is_file():
+            return [figure('soak', f'fj-run failed (status {run.returncode}); see {log}',
+                           None)]
+        warmup = min(args.soak_warmup, args.soak_duration / 4)
+        with open_bag(record) as reader:
+            topics = [f'/{n}/loop_timing' for n in TIMED]
+            raw = read_topics(reader, topics)
+            # The controller's last status: a fault latched during the soak ends its steps.
+            last = {}
+            for m in reader.messages('/diagnostics'):
+                for st in m.message.status:
+                    if st.name.endswith('/controller'):
+                        last = {kv.key: kv.value for kv in st.values}
+        columns = {}
+        for node, topic in zip(TIMED, topics):
+            if topic in raw and raw[topic].count:
+                batches = decode_timing(raw[topic])
+                columns[node] = {c: batches.column(c) for c in batches.columns}
+        # One time base for every node's windows: the first row of any, plus the warm-up.
+        firsts = [float(c['time'][0]) for c in columns.values() if len(c['time'])]
+        start = min(firsts) + warmup if firsts else None
+        timing = {node: windows(c, nominal, args.soak_window, start)
+                  for node, c in columns.items()}
+    figures = soak_figures({n: rss[n] for n in GRAPH_NODES if n in rss}, warmup, timing)
+    figures.append(figure('soak', 'controller: faults latched (last status)',
+                          int(last['faults']) if 'faults' in last else None, '==', 0))
+    if run.returncode != 0:
+        figures.append(figure('soak', f'fj-run exit status (see {log})', run.returncode,
+                              '==', 0))
+    return figures
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     p = argparse.ArgumentParser(prog='fj-bench', description=__doc__,
@@ -502,6 +707,17 @@ def main(argv: list[str] | None = None) -> int:
                    help='recorder: seconds per load level (default 5)')
     p.add_argument('--recorder-rates', type=float, nargs='+', default=list(RECORDER_RATES),
                    help='recorder: load levels in msg/s, increasing')
+    p.add_argument('--soak-duration', type=float, default=600.0,
+                   help='soak: seconds of the free-running run (default 600)')
+    p.add_argument('--soak-params', nargs='+', metavar='FILE',
+                   help='soak: params files (default config/default.yaml)')
+    p.add_argument('--soak-interval', type=float, default=5.0,
+                   help='soak: seconds between RSS samples (default 5)')
+    p.add_argument('--soak-warmup', type=float, default=60.0,
+                   help='soak: seconds left out of the RSS growth (default 60; at most a '
+                   'quarter of the run)')
+    p.add_argument('--soak-window', type=float, default=60.0,
+                   help='soak: seconds per timing window (default 60)')
     p.add_argument('--json', type=Path, metavar='PATH', help='also write the figures as JSON')
     args = p.parse_args(argv)
     chosen = args.sections or ['core', 'offline', 'analysis']
