@@ -5,7 +5,13 @@ A differentiator tracks an input r(t) with v1 and returns v2, the estimate of r'
 three share one discrete-time rule: ``step(r, dt)`` advances the continuous system from the
 previous sample to this one with classical RK4 in ``substeps`` equal sub-steps, the input
 interpolated linearly between the previous and the current sample (first-order hold), and
-returns the derivative estimate at the current sample. ``reset(r, r_dot)`` puts the state on
+returns the derivative estimate at the current sample. An interval much longer than the
+configured sub-steps are made for (a late or skipped sample, free-running: R h > 1 for ISTD
+and MTD) is split into sub-steps of R h = 0.5 instead: RK4 of Eq.(49) loses stability near
+R h = 2.8 and accuracy well before, and one such step turns a 20 ms hiccup of the driver into
+a derivative spike that the law passes on as a torque spike. Every configuration shipped has
+R h <= 0.3 at its rate, so regular samples are stepped exactly as configured.
+``reset(r, r_dot)`` puts the state on
 the input (v1 = r, v2 = r_dot), so that starting does not kick: a differentiator started at
 v1 = 0 on an input r(0) != 0 sees a step of r(0) and answers with a derivative spike of the
 order of R^2 r(0) dt.
@@ -85,6 +91,9 @@ class DifferentiatorParams:
 class _Differentiator:
     """Shared discrete-time rule: RK4 sub-steps with a first-order-hold input."""
 
+    #: Longest RK4 sub-step the configured sub-steps may make, s (None: no limit).
+    max_step: float | None = None
+
     def __init__(self, substeps: int = 1, initialization: str = 'input'):
         self.substeps = substeps
         self.initialization = initialization
@@ -116,9 +125,17 @@ class _Differentiator:
         """
         self.v1, self.v2, self.r_prev = r + self.ramp_offset(r_dot), r_dot, r
 
+    def substeps_for(self, dt: float) -> int:
+        """Sub-steps for an interval of ``dt`` s (see the module docstring)."""
+        n = self.substeps
+        limit = self.max_step
+        if limit is not None and dt > n * limit:
+            return math.ceil(2.0 * dt / limit)
+        return n
+
     def step(self, r: float, dt: float) -> float:
         """Advance one sample period to input ``r``; return the derivative estimate v2."""
-        n = self.substeps
+        n = self.substeps_for(dt)
         h = dt / n
         v1, v2 = self.v1, self.v2
         r0 = self.r_prev
@@ -157,6 +174,8 @@ class Istd(_Differentiator):
         self.a1, self.b1, self.c1 = a1, b1, c1
         self.a2, self.b2, self.c2 = a2, b2, c2
         self._r2 = speed * speed
+        self.max_step = 1.0 / speed
+        self._regular = substeps / speed  # the longest dt stepped with `substeps`
         self._ha1, self._hb1 = 0.5 * a1, 0.5 * b1
         self._ha2, self._hb2 = 0.5 * a2, 0.5 * b2
 
@@ -185,7 +204,7 @@ class Istd(_Differentiator):
 
     def step(self, r: float, dt: float) -> float:
         """Advance one sample period (the shared rule, with Eq.(49) inlined for speed)."""
-        n = self.substeps
+        n = self.substeps if dt <= self._regular else self.substeps_for(dt)
         h = dt / n
         hh = 0.5 * h
         h6 = h / 6.0
@@ -232,6 +251,7 @@ class Mtd(_Differentiator):
         super().__init__(substeps, initialization)
         self.speed, self.a, self.b, self.m = speed, a, b, m
         self._r2 = speed * speed
+        self.max_step = 1.0 / speed
 
     def ramp_offset(self, r_dot: float) -> float:
         """E = -r_dot / R balances Eq.(65) for a ramp (the powers are odd)."""

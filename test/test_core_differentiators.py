@@ -390,3 +390,41 @@ def test_transfer_function_error_is_w_squared_over_r():
         err = abs(1j * speed ** 2 / (-1.0 + 1j * speed + speed ** 2) - 1j)
         assert err == pytest.approx(1.0 / speed, rel=1.5 / speed ** 2)
         assert cmath.isfinite(err)
+
+
+# --- long intervals (a late sample, free-running) -------------------------------------------
+
+def _derivative_error_after_gap(td, gap):
+    """Track r = sin 2t at 1 kHz for 0.3 s, then one interval of ``gap`` s; return |v2 - r'|."""
+    t = 0.0
+    td.start(0.0, 2.0)
+    for _ in range(300):
+        t += DT
+        td.step(math.sin(2.0 * t), DT)
+    t += gap
+    v2 = td.step(math.sin(2.0 * t), gap)
+    return abs(v2 - 2.0 * math.cos(2.0 * t))
+
+
+def test_a_long_interval_is_split_and_stays_accurate():
+    params = default_differentiator_params()           # R = 600, 2 sub-steps: R h = 0.3
+    gap = 0.025                                        # a 25 ms hiccup of the driver
+    td = make_differentiator(params)
+    assert td.substeps_for(DT) == params.substeps      # regular samples: as configured
+    assert td.substeps_for(gap) == math.ceil(2 * gap * params.speed)   # R h = 0.5
+    split = _derivative_error_after_gap(td, gap)
+    # The first-order hold replaces sin 2t by its chord over the gap: the chord's slope is
+    # off r' at the end by at most r'' gap / 2 = 4 * 0.025 / 2 = 0.05, which a fast TD follows.
+    assert split <= 0.06
+    unsplit = make_differentiator(params)
+    unsplit.max_step = None                            # the old rule: 2 sub-steps, R h = 7.5
+    unsplit._regular = math.inf
+    assert not _derivative_error_after_gap(unsplit, gap) <= 10 * split
+
+
+def test_shipped_configs_step_regular_samples_as_configured():
+    for name in ('default.yaml', 'paper.yaml'):
+        params = load_node([CONFIG / name], 'controller')['differentiator']
+        rate = load_node([CONFIG / name], 'controller')['loop'].rate_hz
+        td = make_differentiator(params)
+        assert td.substeps_for(1.0 / rate) == params.substeps, name
