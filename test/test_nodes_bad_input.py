@@ -33,7 +33,7 @@ from fj_control.schema import load_node, LoopParams
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = [str(ROOT / 'config' / 'default.yaml'),
-          str(ROOT / 'test' / 'data' / 'freerun_tolerant.yaml')]
+          str(ROOT / 'config' / 'freerun.yaml')]
 RATE = ['-p', '*.rate_hz:=250.0', '-p', 'controller.differentiator.substeps:=8',
         '-p', 'controller.warmup:=0.5']
 DURATION_S = 14.0

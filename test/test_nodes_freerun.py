@@ -8,7 +8,7 @@ step) every error must lie inside it. The rates the nodes achieved (their own en
 reports) are printed and only loosely checked: two cores run four 1 kHz Python nodes and
 the test.
 
-The params are config/default.yaml with test/data/freerun_tolerant.yaml on top: the
+The params are config/default.yaml with config/freerun.yaml on top: the
 default's gains tolerate at most 3 periods of loop delay, and free-running on this machine
 the delay is 3-5 (see that file); the default loses the bound here.
 """
@@ -27,7 +27,7 @@ from fj_control.schema import load_node
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = [str(ROOT / 'config' / 'default.yaml'),
-          str(ROOT / 'test' / 'data' / 'freerun_tolerant.yaml')]
+          str(ROOT / 'config' / 'freerun.yaml')]
 DURATION_S = 6.0
 #: Every process is up and discovery has settled before the controller's first step.
 WARMUP_S = 1.0

@@ -3,7 +3,7 @@ Killing and restarting single nodes of the running free-running graph (issue 5).
 
 One graph, started from separate node processes the way ``fj-run`` starts them (recorder,
 plant, estimator, controller, trajectory; config/default.yaml with
-test/data/freerun_tolerant.yaml, at :data:`RATE_HZ`), is driven through one scenario; the
+config/freerun.yaml, at :data:`RATE_HZ`), is driven through one scenario; the
 node processes are killed with SIGKILL in turn, mid-run, and started again:
 
 1. recorder: the others keep controlling; the killed bag is repaired with ``fj-bag repair``
@@ -62,7 +62,7 @@ from fj_control.schema import load_node, LoopParams
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = [str(ROOT / 'config' / 'default.yaml'),
-          str(ROOT / 'test' / 'data' / 'freerun_tolerant.yaml')]
+          str(ROOT / 'config' / 'freerun.yaml')]
 RATE_HZ = 250.0
 AMPLITUDE = 0.5
 OVERRIDES = [f'*.rate_hz:={RATE_HZ}', 'controller.differentiator.substeps:=8',

@@ -10,7 +10,8 @@ Sections (``fj-bench [SECTION ...]``, default all that need no DDS: core offline
 - ``analysis``: seconds to analyse a 60 s simulated bag (``fj-simulate --bag``, then the
   ``fj-analyze`` command with plots; median of 3);
 - ``graph``: the free-running graph at 1 kHz (plant, estimator, controller, trajectory,
-  recorder) through ``fj-run config/default.yaml --duration S`` (``--graph-duration``,
+  recorder) through ``fj-run config/default.yaml config/freerun.yaml --duration S``
+  (``--graph-params`` to change the files; ``--graph-duration``,
   30 s), once per executor (``-p '*.executor:=events|single_threaded'``), side by side:
   achieved rate and period p50/p99/max per node and the controller's state-to-command
   latency and late share (from the bag's ``loop_timing``, via fj-analyze), CPU per node and
@@ -346,7 +347,8 @@ def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any
 def _graph_run(args: argparse.Namespace, executor: str, tmp: Path) -> list[Figure]:
     label = f'graph {executor}'
     record = tmp / f'graph-{executor}'
-    cmd = _module('fj_control.cli.run', str(config_dir() / 'default.yaml'), '--duration',
+    files = graph_files(args.graph_params)
+    cmd = _module('fj_control.cli.run', *files, '--duration',
                   f'{args.graph_duration:g}', '--record', str(record),
                   '-p', f'*.executor:={executor}')
     log = tmp / f'graph-{executor}.log'
@@ -362,12 +364,18 @@ def _graph_run(args: argparse.Namespace, executor: str, tmp: Path) -> list[Figur
     cpu = json.loads(cpu_path.read_text()) if cpu_path.is_file() else None
     loss = recording_loss(records['recording']) if 'recording' in records else None
     duration = analysis.get('metrics', {}).get('duration')
-    offline = _offline_metrics([str(config_dir() / 'default.yaml')], duration) \
-        if duration else None
+    offline = _offline_metrics(files, duration) if duration else None
     figures = graph_figures(label, analysis, cpu, loss, offline)
     if status != 0:
         figures.append(figure(label, f'fj-run exit status (see {log})', status, '==', 0))
     return figures
+
+
+def graph_files(given: Sequence[str] | None) -> list[str]:
+    """Params files of a free-running run: ``given``, or the default with freerun.yaml."""
+    if given:
+        return list(given)
+    return [str(config_dir() / 'default.yaml'), str(config_dir() / 'freerun.yaml')]
 
 
 def side_by_side(runs: Mapping[str, Sequence[Figure]]) -> list[Figure]:
@@ -630,7 +638,7 @@ def bench_soak(args: argparse.Namespace) -> list[Figure]:
     from fj_control.analyze.load import read_topics
     from fj_control.bag import open_bag
     from fj_control.schema import load_node
-    files = args.soak_params or [str(config_dir() / 'default.yaml')]
+    files = graph_files(args.soak_params)
     nominal = 1.0 / load_node(files, 'controller')['loop'].rate_hz
     keep = Path(args.keep) if args.keep else None
     with tempfile.TemporaryDirectory(prefix='fj-bench-') as tmp:
@@ -698,6 +706,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--periods', type=int, default=10000, help='control periods to time')
     p.add_argument('--graph-duration', type=float, default=30.0,
                    help='graph: seconds of each free-running run (default 30)')
+    p.add_argument('--graph-params', nargs='+', metavar='FILE',
+                   help='graph and soak: params files (default config/default.yaml '
+                   'config/freerun.yaml)')
     p.add_argument('--executors', nargs='+', choices=EXECUTORS, default=list(EXECUTORS),
                    help='graph: executors to run (default both)')
     p.add_argument('--keep', metavar='DIR', help='graph: keep the bags and logs in DIR')
@@ -710,7 +721,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--soak-duration', type=float, default=600.0,
                    help='soak: seconds of the free-running run (default 600)')
     p.add_argument('--soak-params', nargs='+', metavar='FILE',
-                   help='soak: params files (default config/default.yaml)')
+                   help='soak: params files (default: as --graph-params)')
     p.add_argument('--soak-interval', type=float, default=5.0,
                    help='soak: seconds between RSS samples (default 5)')
     p.add_argument('--soak-warmup', type=float, default=60.0,

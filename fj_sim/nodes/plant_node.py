@@ -209,7 +209,10 @@ class PlantNode(Node):
                 self._command_at = now - max(time.time_ns() - taken[1], 0) * 1e-9
         if self._origin_ns is None:
             self._wall_start = now
-            self._origin_ns = now_ns
+            # The sample grid leads the timer by a quarter period: a tick a little early
+            # still finds its period due (no skipped tick followed by a double step), and a
+            # sample is a quarter period old when published, not anything up to a period.
+            self._origin_ns = now_ns - self.dt_ns // 4
             self._publish_free()
             return
         due = (now_ns - self._origin_ns) // self.dt_ns - self.steps
