@@ -46,6 +46,7 @@ controller:
     k3: 15.0
     k4: 10.0
     torque_limit: 100.0
+    bound_exit: clamp          # the law as printed: no restart of rho after |e| >= rho
     performance:
       kind: eftpf
       initial_bound: 1.0

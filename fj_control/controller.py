@@ -18,7 +18,15 @@ One control period, in this order (the discrete-time semantics of the README):
 On the first period each differentiator starts on its input (see ``differentiators``).
 Outside the bound (|e| >= rho) Eq.(25) is undefined: the normalised error e/rho is limited
 to +-``max_error_ratio`` there, which keeps eps1 and Gamma finite with the sign that pushes
-the error back; such periods are counted in ``bound_violations``.
+the error back; such periods are counted in ``bound_violations``. What happens next is
+``bound_exit``: ``clamp`` (the paper's law, literally) goes on with the clamped error on the
+same rho(t); ``restart`` restarts the performance function and the differentiators from the
+next period (t = 0 of rho again, as after a reset: the prescribed transient is re-entered
+from rho(0), which holds the error again if |e| < rho(0)), counted in ``restarts``. With the
+clamp alone the loop does not come back here: the gains at rho_inf with the error clamped at
+the bound saturate the torque and the error grows (a 50 ms, 60 N m pulse at t = 3 s on the
+default: |e| to 700 rad); restarted, the same pulse leaves the bound for one period and the
+error is back at 3.3e-5 rad within 2 s.
 """
 
 from __future__ import annotations
@@ -48,6 +56,10 @@ class ControllerParams:
                                 low=0.0, open_low=True)
     max_error_ratio: float = param(0.999999, 'limit of |e|/rho used in Eq.(25) when the error '
                                    'reaches the bound', low=0.5, high=1.0, open_low=True)
+    bound_exit: str = param('restart', 'after a period with |e| >= rho: restart (rho and the '
+                            'differentiators from t = 0 again, the error inside rho(0) again) '
+                            'or clamp (go on with e/rho clamped: the paper literally)',
+                            choices=('restart', 'clamp'))
     kp: float = param(10.0, 'M4 proportional gain, N m/rad', low=0.0)
     kd: float = param(10.0, 'M4 derivative gain, N m s/rad', low=0.0)
     pd_feedback: str = param('motor', 'M4 feedback: motor (collocated theta - y_d) or link '
@@ -81,12 +93,19 @@ class PrescribedPerformanceController:
         self._phase = 0
         self._lam0 = (0.0, 0.0, 0.0)
         self.bound_violations = 0
+        self.restarts = 0
         self.saturations = 0
         self.error = self.bound = self.transformed_error = 0.0
         self.virtual_controls = (0.0, 0.0, 0.0)
         self.virtual_control_rates = (0.0, 0.0, 0.0)
         self.saturated = False
         self.outside_bound = False
+
+    def _exit_bound(self) -> None:
+        """After a period outside the bound: restart rho(t) if ``bound_exit`` says so."""
+        if self.params.bound_exit == 'restart' and self.params.method == 'ppc':
+            self.restarts += 1
+            self.start_time = None
 
     def reset(self) -> None:
         """
@@ -198,6 +217,8 @@ class PrescribedPerformanceController:
         self.virtual_control_rates = (lam1_dot, lam2_dot, lam3_dot)
         # Eq.(43)
         tau = -km * (x1 - x3) + jm * lam3_dot + motor_disturbance - p.k4 * eps4 - eps3
+        if self.outside_bound:
+            self._exit_bound()
         return self._limit(tau)
 
     def _pd(self, e: float, e_dot: float, e_motor: float, e_motor_dot: float) -> float:

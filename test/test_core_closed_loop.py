@@ -113,3 +113,35 @@ def test_default_start_has_no_torque_spike():
     z = zero.signals
     zero_peak = np.abs(z['torque_command'][z['time'] < 0.1]).max()
     assert zero_peak >= 1e3 * steady_peak  # orders of magnitude (observed 4.6e3 x)
+
+
+# A 60 N m link-torque pulse for 50 ms at t = 3 s (on top of the 0.1 sin t of Section 5)
+# pushes the default out of its bound (rho_inf = 0.02 rad).
+PULSE = ('plant.link_disturbance.step_times:=[3.0, 3.05]',
+         'plant.link_disturbance.step_values:=[60.0, -60.0]')
+
+
+def test_after_leaving_the_bound_the_restarted_loop_returns_to_normal_control():
+    loop = ClosedLoop.from_files([DEFAULT], list(PULSE))
+    s = loop.run(6.0).signals
+    t, e, rho = s['time'], s['error'], s['bound']
+    outside = np.nonzero(np.abs(e) >= rho)[0]
+    assert outside.size >= 1 and t[outside[0]] >= 3.0  # the pulse did push it out
+    last = outside[-1]
+    # Back inside at every sample after the last violation, rho shrinking again from rho(0):
+    # the restart happened and normal control (|e| < rho: Eq.(25) defined) resumed.
+    assert np.all(np.abs(e[last + 1:]) < rho[last + 1:])
+    assert rho[last + 1] == pytest.approx(RHO.evaluate(0.0)[0])
+    assert loop.controller.restarts == outside.size
+    # And converged as before the pulse: the same 5e-4 rad requirement, 2.5 s after it.
+    assert np.max(np.abs(e[t >= t[last] + 2.5])) <= 5e-4
+    assert np.all(np.isfinite(s['torque_command']))
+
+
+def test_without_the_restart_the_clamped_loop_does_not_come_back():
+    # The paper's law literally (bound_exit clamp): the error stays outside to the end.
+    loop = ClosedLoop.from_files([DEFAULT], [*PULSE, 'controller.bound_exit:=clamp'])
+    s = loop.run(6.0).signals
+    assert np.abs(s['error'][-1]) >= s['bound'][-1]
+    assert loop.controller.restarts == 0
+    assert np.all(np.abs(s['torque_command']) <= 5000.0)  # bounded, though

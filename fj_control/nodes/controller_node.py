@@ -407,6 +407,7 @@ class ControllerNode(Node):
                         'fault_reason': self.fault_reason, 'faults': self.faults,
                         'resets': self.resets, 'steps': self.steps,
                         'bound_violations': ctl.bound_violations,
+                        'bound_restarts': ctl.restarts,
                         'saturations': ctl.saturations, 'unsafe_torques': self.unsafe,
                         'repeated_stamps': self.repeated, 'old_stamps': self.ignored}
         for name, parser in self.parsers.items():
