@@ -90,10 +90,10 @@ def comparison(analyses: Sequence[BagAnalysis]) -> dict[str, Any]:
                      for title, section, key in COMPARISON]}
 
 
-def fmt(value: Any) -> str:
-    """Format a value for a Markdown table."""
+def fmt(value: Any, missing: str = '-') -> str:
+    """Format a value for a table (``missing`` for None)."""
     if value is None:
-        return '-'
+        return missing
     if isinstance(value, bool):
         return 'yes' if value else 'no'
     if isinstance(value, float):

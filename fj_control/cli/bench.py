@@ -105,14 +105,9 @@ def figure(section: str, name: str, value: float | None, op: str = '',
 
 
 def fmt_value(value: Any) -> str:
-    """Text of a value in the table."""
-    if value is None:
-        return 'not measured'
-    if isinstance(value, bool):
-        return 'yes' if value else 'no'
-    if isinstance(value, float):
-        return f'{value:.4g}'
-    return str(value)
+    """Text of a value in the table (the report's format; None is 'not measured')."""
+    from fj_control.analyze.report import fmt
+    return fmt(value, missing='not measured')
 
 
 def format_table(figures: Sequence[Figure]) -> list[str]:
