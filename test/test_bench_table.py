@@ -8,7 +8,9 @@ hand-made analysis, CPU report and recording record whose answers are known.
 from __future__ import annotations
 
 import json
+import os
 import re
+import time
 
 import numpy as np
 import pytest
@@ -131,3 +133,24 @@ def test_soak_windows_and_drift_from_given_periods():
     assert late[0]['periods'] == pytest.approx(45000, abs=2)
     assert late[0]['rate_hz'] == pytest.approx(750.0, rel=1e-3)
     assert drift([], 'rate_hz') == (None, None, None)
+
+
+def test_cpu_ticks_of_this_process_agree_with_os_times():
+    from fj_control.cli.bench import cpu_ticks
+    deadline = time.process_time() + 0.3
+    while time.process_time() < deadline:
+        pass  # burn some CPU so that the figure is not just start-up
+    t = os.times()
+    ticks = cpu_ticks(os.getpid())
+    # Both are this process's user + system time; os.times() counts the same ticks.
+    assert ticks / os.sysconf('SC_CLK_TCK') == pytest.approx(t.user + t.system, abs=0.05)
+    assert cpu_ticks(2**22 + 12345) is None  # no such process
+
+
+def test_steady_cores_is_ticks_over_time_per_node():
+    from fj_control.cli.bench import steady_cores
+    first = {'plant': (8.0, 1000), 'controller': (8.1, 500), 'gone': (8.0, 1)}
+    last = {'plant': (28.0, 1800), 'controller': (28.1, 1500)}
+    cores = steady_cores(first, last, 100.0)
+    assert cores == {'plant': pytest.approx(800 / 100 / 20.0),
+                     'controller': pytest.approx(1000 / 100 / 20.0)}

@@ -347,7 +347,7 @@ def _graph_run(args: argparse.Namespace, executor: str, tmp: Path) -> list[Figur
                   f'{args.graph_duration:g}', '--record', str(record),
                   '-p', f'*.executor:={executor}')
     log = tmp / f'graph-{executor}.log'
-    status = _run(cmd, bench_environment(), log, args.graph_duration + 180)
+    status, steady = _run_sampling_cpu(cmd, log, args.graph_duration)
     if not (record / 'metadata.yaml').is_file():
         return [figure(label, f'fj-run failed (status {status}); see {log}', None)]
     from fj_control.analyze import analyze_bag
@@ -361,9 +361,63 @@ def _graph_run(args: argparse.Namespace, executor: str, tmp: Path) -> list[Figur
     duration = analysis.get('metrics', {}).get('duration')
     offline = _offline_metrics(files, duration) if duration else None
     figures = graph_figures(label, analysis, cpu, loss, offline)
+    # After the figures from cpu.json (whole process lives): the steady state.
+    at = next(i for i, f in enumerate(figures) if f.name == 'CPU total, cores') + 1
+    figures[at:at] = [figure(label, 'CPU total in the steady state, cores',
+                             None if steady is None else sum(steady.values()), '<=', 1.2)]
     if status != 0:
         figures.append(figure(label, f'fj-run exit status (see {log})', status, '==', 0))
     return figures
+
+
+#: Graph run: CPU is sampled from this long after the start (processes started, discovery
+#: done, the controller's warm-up over) to this long before the end.
+STEADY_FROM_S, STEADY_TO_END_S = 8.0, 2.0
+
+
+def cpu_ticks(pid: int, proc: Path = Path('/proc')) -> int | None:
+    """Return utime + stime of a process in clock ticks (None once it is gone)."""
+    try:
+        fields = (proc / str(pid) / 'stat').read_text().rsplit(')', 1)[1].split()
+    except OSError:
+        return None
+    return int(fields[11]) + int(fields[12])  # fields 14 and 15 of proc_pid_stat(5)
+
+
+def steady_cores(first: Mapping[str, tuple[float, int]], last: Mapping[str, tuple[float, int]],
+                 ticks_per_s: float) -> dict[str, float]:
+    """Cores per node between two ``node -> (time s, CPU ticks)`` samples."""
+    return {n: (last[n][1] - first[n][1]) / ticks_per_s / (last[n][0] - first[n][0])
+            for n in first if n in last and last[n][0] > first[n][0]}
+
+
+def _run_sampling_cpu(cmd: list[str], log: Path, duration: float
+                      ) -> tuple[int, dict[str, float] | None]:
+    """Run fj-run; return its status and each node's cores in the steady state (or None)."""
+    samples: list[dict[str, tuple[float, int]]] = []
+    with open(log, 'wb') as out:
+        run = subprocess.Popen(cmd, env=bench_environment(), stdout=out,
+                               stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        start = time.monotonic()
+        if duration >= STEADY_FROM_S + STEADY_TO_END_S + 2.0:
+            for when in (STEADY_FROM_S, duration - STEADY_TO_END_S):
+                try:
+                    run.wait(timeout=max(start + when - time.monotonic(), 0.0))
+                    break  # ended early: no steady state to sample
+                except subprocess.TimeoutExpired:
+                    pass
+                now = time.monotonic() - start
+                ticks = {node: cpu_ticks(pid) for node, pid in node_pids(run.pid).items()}
+                samples.append({n: (now, t) for n, t in ticks.items() if t is not None})
+        try:
+            status = run.wait(timeout=duration + 180)
+        except subprocess.TimeoutExpired:
+            run.kill()
+            status = run.wait()
+    if len(samples) < 2:
+        return status, None
+    cores = steady_cores(samples[0], samples[1], os.sysconf('SC_CLK_TCK'))
+    return status, (cores if len(cores) == len(GRAPH_NODES) else None)
 
 
 def graph_files(given: Sequence[str] | None) -> list[str]:
