@@ -118,6 +118,11 @@ def test_nodes_survive_every_bad_message_class(ros_env):
     try:
         assert wait_until(lambda: len(torques) > 50, DURATION_S - 4.0), (
             f'the controller never controlled:\n{proc.output}')
+        # Each bad message must reach every subscriber of its topic: wait for the matches
+        # (the torques above only show that the test's subscription matched).
+        assert wait_until(lambda: pubs['joint_states'].get_subscription_count() >= 2
+                          and all(p.get_subscription_count() >= 1 for p in pubs.values()),
+                          10.0), {t: p.get_subscription_count() for t, p in pubs.items()}
         sent = 0
         for _ in range(REPEAT):
             for topic, _, make in BAD:
