@@ -454,6 +454,9 @@ def test_recorder_killed_mid_run_leaves_a_repairable_bag(run):
         torques = [m.message.data for m in bag.messages('/torque_command')]
     watch = run['watch']
     received = [s for t, s, _, _ in watch.get('joints', until=phase['kill'])]
+    assert received, 'the test received no joint state before the recorder was killed'
+    assert stamps, (f'the killed bag holds no joint state after repair:\n{repair.stdout}'
+                    f'{repair.stderr}\n{run["output"]}')
     # Lost: what the test had received before the kill and the bag does not hold.
     lost_s = (max(received) - max(stamps)) * 1e-9
     print(f'killed recorder: {len(stamps)} joint states kept, {lost_s:.3f} s lost')
