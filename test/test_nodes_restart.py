@@ -295,7 +295,11 @@ def run(tmp_path_factory, ros_env):
         phases['start'] = {'resumed': start[0], 'since': 0.0}
         _hold(ros, watch, nodes, phases['start'])
 
-        # 1. recorder: killed, and a new one started at once; control goes on.
+        # 1. recorder: killed, and a new one started at once; control goes on. It must have
+        # been recording for a while (its status counts messages; chunks are flushed every
+        # flush_interval, 0.5 s), or there is nothing on disk to repair.
+        assert wait_until(lambda: watch.recording(0.0), 30.0), 'the recorder never recorded'
+        time.sleep(2.0)
         rec = phases['recorder'] = {}
         rec['kill'], rec['kill_wall'] = nodes.kill('recorder')
         time.sleep(DEAD_S)
