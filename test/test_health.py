@@ -367,3 +367,31 @@ def wait_for(fn, timeout):
             return value
         time.sleep(0.005)
     return None
+
+
+@pytest.mark.parametrize('kind', ['events', 'single_threaded'])
+def test_polled_subscription_fallback_still_delivers_the_newest(ros, kind):
+    # Where rclpy keeps no `_subscriptions` list, the subscription stays with the executor:
+    # its callback must keep the message for take(), not swallow it. Simulated by handing
+    # the subscription back to the node, as the fallback leaves it.
+    node = _ExecutorChoice(kind)
+    poll = PolledSubscription(node, JointState, 'reference')
+    node._subscriptions.append(poll.sub)
+    poll.polled = False
+    executor = make_executor(node)
+    source = Node('fallback_source')
+    pub = source.create_publisher(JointState, 'reference', 10)
+    executor.add_node(node)
+    try:
+        assert spin_until(executor, lambda: pub.get_subscription_count() == 1)
+        pub.publish(reference(4))
+        assert spin_until(executor, lambda: poll._kept is not None)  # dispatched to _keep
+        msg, received_ns = poll.take()
+        assert msg.position[0] == 4.0 and received_ns > 0
+        assert poll.take() is None
+        poll.destroy()
+        assert poll.sub not in list(node.subscriptions)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        source.destroy_node()

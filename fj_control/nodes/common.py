@@ -155,10 +155,11 @@ class PolledSubscription:
     def __init__(self, node: Node, msg_type: Any, topic: str):
         self.node = node
         self.msg_type = msg_type
-        self.sub = subscription(node, msg_type, topic, _never, depth=1)
+        self._kept: tuple[Any, int] | None = None
+        self.sub = subscription(node, msg_type, topic, self._keep, depth=1)
         # Private rclpy state: if it is not where rclpy 7 keeps it, stay a normal
-        # subscription whose callback does nothing (take() still works: nothing is lost
-        # but the saving).
+        # subscription whose callback keeps the newest message for take(): nothing is lost
+        # but the saving.
         owned = getattr(node, '_subscriptions', None)
         if isinstance(owned, list) and self.sub in owned:
             owned.remove(self.sub)
@@ -169,7 +170,7 @@ class PolledSubscription:
 
     def take(self) -> tuple[Any, int] | None:
         """Return ``(newest message, received_timestamp ns)`` since the last take, or None."""
-        newest = None
+        newest, self._kept = self._kept, None
         handle = self.sub.handle
         while True:
             taken = handle.take_message(self.msg_type, False)
@@ -177,6 +178,10 @@ class PolledSubscription:
                 return newest
             msg, info = taken
             newest = (msg, info['received_timestamp'])
+
+    def _keep(self, msg: Any) -> None:
+        # Dispatched only in the fallback (an executor sees the subscription).
+        self._kept = (msg, time.time_ns())
 
     def get_publisher_count(self) -> int:
         """Return the number of publishers matched to the subscription."""
@@ -188,10 +193,6 @@ class PolledSubscription:
             self.sub.destroy()
         else:
             self.node.destroy_subscription(self.sub)
-
-
-def _never(msg: Any) -> None:
-    """Do nothing: a polled subscription's callback is never dispatched."""
 
 
 def stamp_ns(stamp: Any) -> int:
