@@ -158,8 +158,13 @@ def test_nodes_survive_every_bad_message_class(ros_env):
         assert m and int(m.group(1)) > 0, controller
     m = re.search(r'rejected joint_states (\d+)', summary('estimator'))
     assert m and int(m.group(1)) > 0, summary('estimator')
+    # The plant takes only the newest command at its tick (a polled, depth-1 reader): in the
+    # running graph the controller's next command may supersede a bad one before the
+    # plant looks, so its count may be anything from 0 up. Its rejection of each bad command
+    # it does see is tested alone (test_nodes_shell) and in the fuzz suite; here the count
+    # must only be sane, and every torque it applied is checked through the stream above.
     m = re.search(r'rejected commands (\d+)', summary('plant'))
-    assert m and int(m.group(1)) > 0, summary('plant')
+    assert m and 0 <= int(m.group(1)) <= sent, summary('plant')
     # The throttled warnings name the topic and the problem.
-    for topic in ('joint_states', 'reference', 'disturbance_estimate', 'torque_command'):
+    for topic in ('joint_states', 'reference', 'disturbance_estimate'):
         assert re.search(rf'{topic}: message rejected: \w', output), topic
