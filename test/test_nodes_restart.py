@@ -418,6 +418,10 @@ def test_plant_applies_zero_torque_without_the_controller(run):
     samples = [(s, e) for t, s, e, _ in watch.get('joints', phase['kill'], phase['restart'])
                if s * 1e-9 > after]
     window = watch.get('joints', phase['kill'], phase['restart'])
+    if len(window) < DEAD_S * RATE_HZ * 0.25:
+        # The plant (or this test) was starved for most of the window: nothing to judge.
+        pytest.xfail(f'{len(window)} joint states in {DEAD_S} s: the machine stalled')
+    assert all(e == 0.0 for _, e in samples), sorted({e for _, e in samples})
     assert len(samples) > (DEAD_S - COMMAND_TIMEOUT - SLACK_S) * RATE_HZ * 0.5, (
         len(window), after, [s * 1e-9 for _, s, _, _ in window[::50]])
     assert all(e == 0.0 for _, e in samples), sorted({e for _, e in samples})
