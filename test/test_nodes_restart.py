@@ -269,7 +269,7 @@ def _hold(ros: Ros, watch: Watch, nodes: Graph, record: dict) -> None:
         # periods it missed) can throw the joint far out: only a new plant brings it back.
         record.setdefault('stalls', []).append(result['fault_reason'])
         since = time.monotonic()
-        if abs(watch.joints[-1][3]) > 2 * AMPLITUDE:
+        if watch.joints and abs(watch.joints[-1][3]) > 2 * AMPLITUDE:
             record.setdefault('plant_restarts', 0)
             record['plant_restarts'] += 1
             nodes.kill('plant')

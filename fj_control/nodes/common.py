@@ -25,8 +25,10 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import fields
 import faulthandler
 import math
+import os
 import signal
 import sys
+import threading
 import time
 import typing
 from typing import Any
@@ -615,6 +617,30 @@ class _Stop:
         self.signal = signum
 
 
+def _shutdown_watchdog() -> threading.Event:
+    """
+    Exit (code 1, stacks dumped) if the node has not stopped soon after SIGINT/SIGTERM.
+
+    Python runs a signal handler only when the main thread runs Python code; a main thread
+    stuck inside the executor's C++ would never see the stop flag (once seen here: a plant
+    that SIGINT did not stop in 10 s). The C-level handler still writes the signal to the
+    wakeup fd at once, so a thread waiting on it can enforce the deadline.
+    """
+    finished = threading.Event()
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+
+    def watch() -> None:
+        os.read(read_fd, 1)
+        if not finished.wait(SHUTDOWN_TIMEOUT_S + 2.0):
+            faulthandler.dump_traceback(all_threads=True)
+            os._exit(1)
+
+    threading.Thread(target=watch, name='shutdown-watchdog', daemon=True).start()
+    return finished
+
+
 def make_executor(node: Node) -> Any:
     """
     Return the executor the node's ``executor`` parameter names (events, single_threaded).
@@ -655,6 +681,7 @@ def main(node_cls: type, args: Sequence[str] | None = None) -> int:
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     stop = _Stop()
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    finished = _shutdown_watchdog()
     node = None
     code = 0
     try:
@@ -685,6 +712,7 @@ def main(node_cls: type, args: Sequence[str] | None = None) -> int:
             rclpy.logging.get_logger(name).info(summary)
         rclpy.try_shutdown()
         faulthandler.cancel_dump_traceback_later()
+        finished.set()
         for s, handler in previous.items():
             signal.signal(s, handler)
     return code
