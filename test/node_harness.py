@@ -8,6 +8,7 @@ lives in its own context, spun by one executor thread; all waits here are plain 
 
 from collections import defaultdict
 import math
+from pathlib import Path
 import signal
 import subprocess
 import threading
@@ -23,6 +24,10 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from fj_control.cli.run import find_executable
 from fj_control.graph import spec
 from fj_control.nodes.common import stamp_ns
+
+#: The free-running graph's params files: the default with the free-running tuning on top.
+FREERUN_PARAMS = [str(Path(__file__).resolve().parents[1] / 'config' / name)
+                  for name in ('default.yaml', 'freerun.yaml')]
 
 #: Reader depth of the test's subscriptions: the DDS threads fill it, so a busy test process
 #: loses nothing.

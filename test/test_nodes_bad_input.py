@@ -19,21 +19,18 @@ times, and the counters are required to rise, not to equal the number sent.
 """
 
 import math
-from pathlib import Path
 import re
 import sys
 import time
 
-from node_harness import DEEP, Process, Ros, wait_until
+from node_harness import DEEP, FREERUN_PARAMS, Process, Ros, wait_until
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
 from fj_control.nodes.common import set_stamp
 from fj_control.schema import load_node, LoopParams
 
-ROOT = Path(__file__).resolve().parents[1]
-PARAMS = [str(ROOT / 'config' / 'default.yaml'),
-          str(ROOT / 'config' / 'freerun.yaml')]
+PARAMS = FREERUN_PARAMS
 RATE = ['-p', '*.rate_hz:=250.0', '-p', 'controller.differentiator.substeps:=8',
         '-p', 'controller.warmup:=0.5']
 DURATION_S = 14.0

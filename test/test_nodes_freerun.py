@@ -20,14 +20,13 @@ import re
 import subprocess
 import sys
 
-from node_harness import Process
+from node_harness import FREERUN_PARAMS, Process
 import pytest
 
 from fj_control.schema import load_node
 
 ROOT = Path(__file__).resolve().parents[1]
-PARAMS = [str(ROOT / 'config' / 'default.yaml'),
-          str(ROOT / 'config' / 'freerun.yaml')]
+PARAMS = FREERUN_PARAMS
 DURATION_S = 6.0
 #: Every process is up and discovery has settled before the controller's first step.
 WARMUP_S = 1.0

@@ -49,7 +49,7 @@ import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
-from node_harness import Process, Ros, wait_until
+from node_harness import FREERUN_PARAMS, Process, Ros, wait_until
 import pytest
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
@@ -61,9 +61,7 @@ from fj_control.graph import ControllerShellParams, graph, PlantShellParams
 from fj_control.nodes.common import stamp_ns
 from fj_control.schema import load_node, LoopParams
 
-ROOT = Path(__file__).resolve().parents[1]
-PARAMS = [str(ROOT / 'config' / 'default.yaml'),
-          str(ROOT / 'config' / 'freerun.yaml')]
+PARAMS = FREERUN_PARAMS
 RATE_HZ = 250.0
 #: A controller silent this long after a kill is a stall (see its use).
 STALL_S = 1.0

@@ -66,7 +66,7 @@ from fj_control.nodes.common import (
     Throttled,
 )
 from fj_control.nodes.common import main as node_main
-from fj_control.nodes.health import counters, Diagnostics, ERROR, LoopTiming, OK, WARN
+from fj_control.nodes.health import counters, ERROR, node_health, OK, WARN
 from fj_control.performance import make_performance
 from fj_control.schema import make_component
 from fj_control.trajectories import shift_reference
@@ -128,18 +128,15 @@ class ControllerNode(Node):
         self._last_torque = Float64()
         self._zero_torque = Float64()
         self._zero_torque.data = 0.0
-        self.timing = LoopTiming(self, self.NODE_NAME, self.lockstep, loop.telemetry_period,
-                                 self.dt)
         #: free-running: starting (waiting for inputs / warm-up), controlling, fault.
         self.state = 'controlling' if self.lockstep else 'starting'
         self.fault_reason = ''
         self.faults = 0
         self.resets = 0
         self.fault_ticks = 0
-        self._reported: dict[str, int] = {}
-        self.diagnostics = Diagnostics(self, loop.diagnostics_period, self._status, self.timing,
-                                       hardware_id=link,
-                                       running=lambda: self.state == 'controlling')
+        self.timing, self.diagnostics = node_health(
+            self, self.NODE_NAME, loop, self.dt, self._status,
+            running=lambda: self.state == 'controlling')
         if self.lockstep:
             self._pending: dict[int, dict[str, JointSample]] = {}
             self._since: dict[int, float] = {}
@@ -286,10 +283,7 @@ class ControllerNode(Node):
             return False
         # Fresh by the same rule that latches a fault once controlling: starting with an input
         # older than input_timeout would only latch one at the next joint state.
-        timeout = self.params.groups['shell'].input_timeout
-        missing = [n for n in INPUTS if n not in latest]
-        stale = [n for n in INPUTS if n in self._received and now - self._received[n] > timeout]
-        if missing or stale or self.torque_pub.get_subscription_count() == 0:
+        if self._stale(now) or self.torque_pub.get_subscription_count() == 0:
             self._ready_since = None
             self._idle(now)
             return False
@@ -326,12 +320,11 @@ class ControllerNode(Node):
 
     def _check_stale(self, now: float) -> bool:
         """Latch a fault and return True if an input is older than input_timeout."""
-        timeout = self.params.groups['shell'].input_timeout
-        received = self._received
-        stale = [n for n in INPUTS if now - received[n] > timeout]
+        stale = self._stale(now)
         if not stale:
             return False
-        ages = ', '.join(f'{n} {1e3 * (now - received[n]):.0f} ms' for n in stale)
+        ages = ', '.join(f'{n} {1e3 * (now - self._received[n]):.0f} ms' for n in stale)
+        timeout = self.params.groups['shell'].input_timeout
         self._latch(f'stale input: {ages} old (input_timeout {1e3 * timeout:g} ms)')
         return True
 
@@ -360,6 +353,7 @@ class ControllerNode(Node):
             self._clear(f'inputs fresh for {auto:g} s (fault_auto_reset)')
 
     def _stale(self, now: float) -> list[str]:
+        """Return the inputs missing or without a new sample for input_timeout."""
         timeout = self.params.groups['shell'].input_timeout
         return [n for n in INPUTS
                 if n not in self._received or now - self._received[n] > timeout]
@@ -413,16 +407,15 @@ class ControllerNode(Node):
         for name, parser in self.parsers.items():
             values[f'rejected_{name}'] = parser.rejected
             values.update(counters(f'rejected_{name}', parser.reasons))
-        new = {k: v - self._reported.get(k, 0) for k, v in
-               {**rejected, 'bound_violations': ctl.bound_violations}.items()}
-        self._reported = {**rejected, 'bound_violations': ctl.bound_violations}
+        increase = self.diagnostics.increase
+        violations = increase('bound_violations', ctl.bound_violations)
+        bad = sum(increase(f'rejected_{n}', count) for n, count in rejected.items())
         if self.state == 'fault':
             return ERROR, f'fault: {self.fault_reason}', values
         if self.state == 'starting':
             return WARN, 'waiting for inputs (not controlling)', values
-        if new['bound_violations'] > 0:
-            return WARN, f'{new["bound_violations"]} periods with |e| >= rho', values
-        bad = sum(v for k, v in new.items() if k in rejected)
+        if violations > 0:
+            return WARN, f'{violations} periods with |e| >= rho', values
         if bad:
             return WARN, f'{bad} messages rejected', values
         return OK, 'controlling', values

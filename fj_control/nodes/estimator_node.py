@@ -31,7 +31,7 @@ from fj_control.nodes.common import (
     Throttled,
 )
 from fj_control.nodes.common import main as node_main
-from fj_control.nodes.health import counters, Diagnostics, LoopTiming, OK, WARN
+from fj_control.nodes.health import counters, node_health, OK, WARN
 from fj_control.schema import make_component
 from fj_sim.offline import period_ns
 
@@ -62,12 +62,9 @@ class EstimatorNode(Node):
         self.lockstep = loop.lockstep
         self.restarts = 0
         self._restart = False
-        self._reported = 0
-        self.timing = LoopTiming(self, self.NODE_NAME, loop.lockstep, loop.telemetry_period,
-                                 self.dt_ns * 1e-9)
-        self.diagnostics = Diagnostics(self, loop.diagnostics_period, self._status,
-                                       self.timing, hardware_id=loop.link_joint,
-                                       running=lambda: self.updates > 0)
+        self.timing, self.diagnostics = node_health(
+            self, self.NODE_NAME, loop, self.dt_ns * 1e-9, self._status,
+            running=lambda: self.updates > 0)
         self.reset_service = self.create_service(Trigger, '~/reset', self._on_reset)
         self.get_logger().info(f'estimating for joints {self.names} (k = '
                                f'{g["estimator"].filter_constant:g} s)')
@@ -140,8 +137,7 @@ class EstimatorNode(Node):
                   'repeated_stamps': self.repeated, 'stamps_backwards': self.backwards,
                   'rejected_joint_states': self.parse.rejected,
                   **counters('rejected_joint_states', self.parse.reasons)}
-        new = self.parse.rejected - self._reported
-        self._reported = self.parse.rejected
+        new = self.diagnostics.increase('rejected', self.parse.rejected)
         if self.updates == 0:
             return WARN, 'no joint state yet', values
         if new:

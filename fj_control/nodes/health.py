@@ -165,9 +165,16 @@ class Diagnostics:
         self.name = node.get_fully_qualified_name()
         self.last_level = OK
         self.last_message = ''
+        self._totals: dict[str, int] = {}
         # Steady clock: reports keep coming in lockstep, whatever simulated time does.
         self.timer = node.create_timer(period, self.publish,
                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def increase(self, key: str, total: int) -> int:
+        """Return how much the counter ``key`` grew since the previous call with it."""
+        new = total - self._totals.get(key, 0)
+        self._totals[key] = total
+        return new
 
     def publish(self) -> None:
         """Build and publish the status (the timer calls this)."""
@@ -194,6 +201,14 @@ class Diagnostics:
         self.last_level, self.last_message = level, message
 
 
+def node_health(node: Node, name: str, loop: Any, nominal_period: float, status: StatusFn,
+                running: Callable[[], bool]) -> tuple[LoopTiming, Diagnostics]:
+    """Create the loop timing and the diagnostics of a graph node from its loop params."""
+    timing = LoopTiming(node, name, loop.lockstep, loop.telemetry_period, nominal_period)
+    return timing, Diagnostics(node, loop.diagnostics_period, status, timing,
+                               hardware_id=loop.link_joint, running=running)
+
+
 def _text(value: Any) -> str:
     if isinstance(value, bool):
         return 'true' if value else 'false'
@@ -212,5 +227,6 @@ def counters(prefix: str, counts: Mapping[str, int]) -> dict[str, int]:
     return {f'{prefix}_{reason.replace(" ", "_")}': n for reason, n in counts.items()}
 
 
-__all__ = ['counters', 'Diagnostics', 'ERROR', 'level_name', 'LoopTiming', 'OK', 'WARN',
+__all__ = ['counters', 'Diagnostics', 'ERROR', 'level_name', 'LoopTiming', 'node_health', 'OK',
+           'WARN',
            'window_stats']

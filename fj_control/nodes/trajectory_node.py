@@ -36,7 +36,7 @@ from fj_control.nodes.common import (
     subscription,
 )
 from fj_control.nodes.common import main as node_main
-from fj_control.nodes.health import Diagnostics, LoopTiming, OK, WARN
+from fj_control.nodes.health import node_health, OK, WARN
 from fj_control.schema import make_component
 from fj_sim.offline import period_ns
 
@@ -59,12 +59,9 @@ class TrajectoryNode(Node):
         self.samples = 0
         self._start_ns: int | None = None
         self._first_wall: float | None = None
-        self.timing = LoopTiming(self, self.NODE_NAME, loop.lockstep, loop.telemetry_period,
-                                 self.dt_ns * 1e-9)
-        self.diagnostics = Diagnostics(self, loop.diagnostics_period, self._status,
-                                       self.timing, hardware_id=loop.link_joint,
-                                       running=lambda: self._start_ns is not None
-                                       or self.lockstep)
+        self.timing, self.diagnostics = node_health(
+            self, self.NODE_NAME, loop, self.dt_ns * 1e-9, self._status,
+            running=lambda: self._start_ns is not None or self.lockstep)
         self.command_parser = CommandParser(self, 'torque_command')
         if self.lockstep:
             self.clock_sub = subscription(self, Clock, '/clock', self._on_clock)

@@ -46,7 +46,7 @@ from fj_control.nodes.common import (
     Throttled,
 )
 from fj_control.nodes.common import main as node_main
-from fj_control.nodes.health import counters, Diagnostics, LoopTiming, OK, WARN
+from fj_control.nodes.health import counters, node_health, OK, WARN
 from fj_control.schema import make_component
 from fj_sim.disturbances import Disturbance
 from fj_sim.offline import period_ns
@@ -101,12 +101,9 @@ class PlantNode(Node):
         self._wall_end: float | None = None
         self.done: Future | None = None
         self._warn_overrun = Throttled(self.get_logger())
-        self.timing = LoopTiming(self, self.NODE_NAME, self.lockstep, loop.telemetry_period,
-                                 self.dt)
-        self._reported = 0
-        self.diagnostics = Diagnostics(self, loop.diagnostics_period, self._status,
-                                       self.timing, hardware_id=loop.link_joint,
-                                       running=lambda: self._wall_start is not None)
+        self.timing, self.diagnostics = node_health(
+            self, self.NODE_NAME, loop, self.dt, self._status,
+            running=lambda: self._wall_start is not None)
         if self.lockstep:
             self.clock_pub = publisher(self, ClockMsg, '/clock')
             shell = g['shell']
@@ -178,7 +175,7 @@ class PlantNode(Node):
         """Commands rejected (non-finite, or beyond ``effort_limit``)."""
         return self.command_parser.rejected
 
-    def _on_command(self, msg: Float64) -> None:
+    def _on_command(self, msg: Float64, received_at: float | None = None) -> None:
         # A non-finite command, or one beyond the physical effort_limit, is not used (the
         # last good one is held, zero after command_timeout); one merely above the
         # actuator's torque_limit is clamped by the plant, as offline (counted).
@@ -192,7 +189,7 @@ class PlantNode(Node):
             self._lockstep_command(value)
         else:
             self._command = value
-            self._command_at = time.monotonic()
+            self._command_at = received_at if received_at is not None else time.monotonic()
 
     def _tick(self) -> None:
         # The simulated joint keeps up with the wall clock in whole periods: a late tick
@@ -202,11 +199,8 @@ class PlantNode(Node):
         now_ns = self.get_clock().now().nanoseconds
         taken = self.command_poll.take()
         if taken is not None:
-            accepted = self.commands
-            self._on_command(taken[0])
-            if self.commands > accepted:
-                # Its age counts from when it arrived, not from this tick.
-                self._command_at = now - max(time.time_ns() - taken[1], 0) * 1e-9
+            # Its age counts from when it arrived, not from this tick.
+            self._on_command(taken[0], now - max(time.time_ns() - taken[1], 0) * 1e-9)
         if self._origin_ns is None:
             self._wall_start = now
             # The sample grid leads the timer by a quarter period: a tick a little early
@@ -346,8 +340,7 @@ class PlantNode(Node):
         if not self.lockstep:
             values.update(zero_torque_periods=self.zero_torque_periods, overruns=self.overruns)
         values.update(counters('rejected_torque_command', self.command_parser.reasons))
-        new = self.bad_commands - self._reported
-        self._reported = self.bad_commands
+        new = self.diagnostics.increase('rejected', self.bad_commands)
         if self._wall_start is None:
             return WARN, 'waiting for peers' if self.lockstep else 'not started', values
         if new:
