@@ -70,14 +70,28 @@ class Ros:
         rclpy.try_shutdown(context=self.context)
         self.thread.join(2.0)
 
-    def call(self, srv_type, name, request, timeout=10.0):
-        """Call a service and return the response (AssertionError on timeout)."""
+    def call(self, srv_type, name, request, timeout=10.0, resend=1.0):
+        """
+        Call a service and return the response (AssertionError on timeout).
+
+        The request is sent again every ``resend`` s until one is answered: wait_for_service
+        only says that the server's request reader is matched, and a response sent before the
+        server has matched our response reader is lost (a CI run lost one). Only for requests
+        that may be served twice.
+        """
         client = self.node.create_client(srv_type, name)
         try:
             assert client.wait_for_service(timeout_sec=timeout), f'no service {name}'
-            future = client.call_async(request)
-            assert wait_until(future.done, timeout), f'{name}: no response'
-            return future.result()
+            deadline = time.monotonic() + timeout
+            futures = []
+            while time.monotonic() < deadline:
+                futures.append(client.call_async(request))
+                done = wait_until(lambda: any(f.done() for f in futures),
+                                  min(resend, deadline - time.monotonic()))
+                if done:
+                    return next(f for f in futures if f.done()).result()
+            raise AssertionError(f'{name}: no response in {timeout:g} s '
+                                 f'({len(futures)} requests)')
         finally:
             self.node.destroy_client(client)
 

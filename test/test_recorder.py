@@ -418,3 +418,47 @@ def test_low_disk_during_recording_finishes_the_bag_with_status_1(node, monkeypa
     with open_bag(node.output) as bag:  # complete, with the end record saying why
         records = {m.name: m.data for m in bag.metadata()}
     assert 'left on the file system' in records['recording']['error']
+
+
+class _LossyClient:
+    """A parameter service client whose first ``lost`` requests are never answered."""
+
+    def __init__(self, response, lost):
+        self.response, self.lost, self.requests = response, lost, 0
+
+    def service_is_ready(self):
+        return True
+
+    def call_async(self, _request):
+        from rclpy.task import Future
+
+        self.requests += 1
+        future = Future()
+        if self.requests > self.lost:
+            future.set_result(self.response)
+        return future
+
+
+def test_parameter_query_resends_an_unanswered_request(node):
+    from rcl_interfaces.msg import ListParametersResult, ParameterValue
+    from rcl_interfaces.srv import GetParameters, ListParameters
+
+    import fj_control.nodes.recorder_node as recorder_module
+
+    query = recorder_module._ParameterQuery(node, '/elsewhere/plant', timeout=10.0)
+    node.destroy_client(query.list_client)
+    node.destroy_client(query.get_client)
+    names = ListParameters.Response(result=ListParametersResult(names=['stiffness']))
+    query.list_client = _LossyClient(names, lost=2)
+    query.get_client = _LossyClient(
+        GetParameters.Response(values=[ParameterValue(type=3, double_value=17.5)]), lost=1)
+    node._queries = {query.fqn: query}
+    start = time.monotonic()
+    for tick in range(8):  # every 0.2 s of a fake clock for 1.6 s
+        node._advance_queries(start + 0.2 * tick)
+    # list: sent at 0, resent at 0.6 and 1.2 (answered); get: sent at 1.4, not yet resent
+    assert (query.list_client.requests, query.get_client.requests) == (3, 1)
+    assert not query.finished
+    node._advance_queries(start + 2.0)  # RESEND_S after the get: sent again and answered
+    assert query.get_client.requests == 2
+    assert query.values == {'stiffness': '17.5'} and not query.error

@@ -46,6 +46,7 @@ import dataclasses
 from datetime import datetime, UTC
 import importlib
 import json
+import math
 import os
 from pathlib import Path
 import shutil
@@ -300,6 +301,12 @@ class _Topic:
         self.warned = False
 
 
+#: A parameter request unanswered for this long is sent again: wait_for_service only says that
+#: the server's request reader is matched, and a response sent before the server has matched
+#: our response reader is lost (both requests are idempotent).
+RESEND_S = 0.5
+
+
 class _ParameterQuery:
     """ListParameters then GetParameters of one remote node, with a deadline."""
 
@@ -310,6 +317,7 @@ class _ParameterQuery:
         self.get_client = node.create_client(GetParameters, f'{fqn}/get_parameters')
         self.deadline = time.monotonic() + timeout
         self.state = 'waiting for services'
+        self.resend_at = math.inf
         self.names: list[str] = []
         self.values: dict[str, str] | None = None
         self.error = ''
@@ -681,23 +689,33 @@ class RecorderNode(Node):
             elif query.state == 'waiting for services' and query.list_client.service_is_ready() \
                     and query.get_client.service_is_ready():
                 query.state = 'listing'
-                future = query.list_client.call_async(ListParameters.Request())
-                future.add_done_callback(lambda f, q=query: self._on_list(q, f))
+                self._send(query, now)
+            elif now >= query.resend_at:
+                self._send(query, now)
+
+    def _send(self, query: _ParameterQuery, now: float) -> None:
+        """Send the request of the query's state (again, if the last one went unanswered)."""
+        query.resend_at = now + RESEND_S
+        if query.state == 'listing':
+            future = query.list_client.call_async(ListParameters.Request())
+            future.add_done_callback(lambda f, q=query: self._on_list(q, f))
+        else:
+            future = query.get_client.call_async(GetParameters.Request(names=query.names))
+            future.add_done_callback(lambda f, q=query: self._on_get(q, f))
 
     def _on_list(self, query: _ParameterQuery, future: Any) -> None:
-        if query.finished:
-            return
+        if query.finished or query.state != 'listing':
+            return  # a late answer to a resent request
         try:
             query.names = list(future.result().result.names)
         except Exception as exc:  # noqa: BLE001 - a failed service call, whatever its kind
             self._query_failed(query, f'list_parameters failed: {exc!r}')
             return
         query.state = 'getting'
-        future = query.get_client.call_async(GetParameters.Request(names=query.names))
-        future.add_done_callback(lambda f, q=query: self._on_get(q, f))
+        query.resend_at = 0.0  # sent by the next tick, on its clock
 
     def _on_get(self, query: _ParameterQuery, future: Any) -> None:
-        if query.finished:
+        if query.finished or query.state != 'getting':
             return
         try:
             values = future.result().values
