@@ -45,6 +45,7 @@ setup(
             'controller = fj_control.nodes.controller_node:main',
             'trajectory = fj_control.nodes.trajectory_node:main',
             'recorder = fj_control.nodes.recorder_node:main',
+            'container = fj_control.nodes.container:main',
             # Command-line tools
             'fj-simulate = fj_control.cli.simulate:main',
             'fj-paper = fj_control.cli.paper:main',

@@ -116,6 +116,13 @@ NODES: tuple[NodeSpec, ...] = (
 #: so that in lockstep the plant waits for it before the first step.
 RECORDER = NodeSpec('recorder', 'recorder', ('joint_states',))
 
+#: The nodes the ``container`` executable can run in one process (all of :data:`NODES`).
+COMPOSABLE: tuple[str, ...] = tuple(s.name for s in NODES)
+
+#: The container (:mod:`fj_control.nodes.container`): the nodes of a composed graph in one
+#: process; it is not a node itself, so it is never renamed.
+CONTAINER = NodeSpec('container', 'container')
+
 
 def spec(name: str) -> NodeSpec:
     """Return the spec of the node called ``name``."""
@@ -155,10 +162,12 @@ class NodeLaunch:
     params_files: tuple[str, ...]
     overrides: tuple[Override, ...] = ()
     remappings: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+    #: The container's nodes (their own launches); empty for a node.
+    members: tuple[NodeLaunch, ...] = ()
 
     @property
     def name(self) -> str:
-        """Node name."""
+        """Node name (the container's: ``container``)."""
         return self.spec.name
 
     @property
@@ -167,23 +176,30 @@ class NodeLaunch:
         return f'{self.namespace.rstrip("/")}/{self.spec.name}'
 
     def parameters(self) -> dict[str, Any]:
-        """Return the overrides as one mapping, later ones winning."""
+        """Return the overrides as one mapping, later ones winning (``NODE.NAME``: a container)."""
+        if self.members:
+            return {f'{m.name}.{k}': v for m in self.members for k, v in m.parameters().items()}
         return {o.name: o.value for o in self.overrides}
 
     def overrides_file_text(self) -> str | None:
         """Return the params file holding the overrides (None if there are none)."""
-        if not self.overrides:
+        launches = self.members or (self,)
+        doc = {m.full_name: {'ros__parameters': m.parameters()} for m in launches if m.overrides}
+        if not doc:
             return None
-        doc = {self.full_name: {'ros__parameters': self.parameters()}}
         return yaml.safe_dump(doc, default_flow_style=None, sort_keys=False)
 
     def ros_arguments(self, overrides_file: str | Path | None = None) -> list[str]:
         """
         Command-line arguments after the executable, as ``ros2 run`` would pass them.
 
-        ``overrides_file`` is where the caller wrote :meth:`overrides_file_text`.
+        ``overrides_file`` is where the caller wrote :meth:`overrides_file_text`. A container
+        gets ``--nodes`` and no ``__node`` remap (it would rename every node in it).
         """
-        args = ['--ros-args', '-r', f'__node:={self.spec.name}']
+        if self.members:
+            args = ['--nodes', *(m.name for m in self.members), '--ros-args']
+        else:
+            args = ['--ros-args', '-r', f'__node:={self.spec.name}']
         if self.namespace != '/':
             args += ['-r', f'__ns:={self.namespace}']
         for path in self.params_files:
@@ -203,8 +219,8 @@ def normalize_namespace(namespace: str) -> str:
 
 def graph(params_files: Iterable[str | Path], *, namespace: str = '/', lockstep: bool = False,
           duration: float | None = None, overrides: Iterable[str] = (),
-          nodes: Sequence[NodeSpec] = NODES, record: str | Path | None = None
-          ) -> list[NodeLaunch]:
+          nodes: Sequence[NodeSpec] = NODES, record: str | Path | None = None,
+          composed: bool = False) -> list[NodeLaunch]:
     """
     Describe the graph to start.
 
@@ -226,6 +242,9 @@ def graph(params_files: Iterable[str | Path], *, namespace: str = '/', lockstep:
     record
         Bag directory to record the run to (the recorder is then started first, with the
         params files attached to the bag); None: no recorder.
+    composed
+        Run the nodes (not the recorder) in one ``container`` process: one entry, with the
+        nodes' own entries as its ``members``.
 
     Returns
     -------
@@ -257,6 +276,10 @@ def graph(params_files: Iterable[str | Path], *, namespace: str = '/', lockstep:
             if target in ('*', s.name):
                 given.append(Override(name, value))
         out.append(NodeLaunch(s, ns, files, tuple(given)))
+    if composed:
+        members = tuple(n for n in out if n.name in COMPOSABLE)
+        container = NodeLaunch(CONTAINER, ns, files, members=members)
+        out = [n for n in out if n.name not in COMPOSABLE] + [container]
     return out
 
 

@@ -4,10 +4,12 @@ Launch the fj node graph: the same nodes, arguments and parameters as ``fj-run``
     ros2 launch fj_control fj.launch.py
     ros2 launch fj_control fj.launch.py params_files:=a.yaml,b.yaml namespace:=/joint1
     ros2 launch fj_control fj.launch.py lockstep:=true duration:=5.0
+    ros2 launch fj_control fj.launch.py composed:=true
 
 ``params_files`` is a comma-separated list (later files win; default: the installed
 ``config/default.yaml``); ``duration`` is simulated seconds and applies to lockstep only (a
-free-running launch runs until Ctrl-C). As with ``fj-run``, the launch ends when any node
+free-running launch runs until Ctrl-C); ``composed:=true`` runs the nodes in one ``container``
+process, as ``fj-run --composed``. As with ``fj-run``, the launch ends when any node
 exits. The graph itself is :func:`fj_control.graph.graph`; this file only turns it into
 launch_ros ``Node`` actions, so launch is imported inside the functions only.
 """
@@ -15,10 +17,12 @@ launch_ros ``Node`` actions, so launch is imported inside the functions only.
 from fj_control.graph import graph, NodeLaunch
 
 
-def node_launches(params_files, namespace='/', lockstep=False, duration=None, overrides=()):
+def node_launches(params_files, namespace='/', lockstep=False, duration=None, overrides=(),
+                  composed=False):
     """Return the graph this launch file starts (the list fj-run starts for the same input)."""
     return graph(params_files, namespace=namespace, lockstep=lockstep,
-                 duration=duration if lockstep else None, overrides=overrides)
+                 duration=duration if lockstep else None, overrides=overrides,
+                 composed=composed)
 
 
 def node_action(launch: NodeLaunch):
@@ -37,9 +41,12 @@ def node_action(launch: NodeLaunch):
                                          delete=False) as f:
             f.write(text)
         parameters.append(f.name)
+    # A container is not renamed (a name would rename every node in it); it gets --nodes.
     return Node(package=launch.spec.package, executable=launch.spec.executable,
-                name=launch.name,
+                name=None if launch.members else launch.name,
                 namespace=None if launch.namespace == '/' else launch.namespace,
+                arguments=['--nodes', *(m.name for m in launch.members)] if launch.members
+                else None,
                 parameters=parameters, remappings=list(launch.remappings), output='screen',
                 emulate_tty=True, on_exit=[Shutdown(reason=f'{launch.name} exited')])
 
@@ -58,7 +65,8 @@ def _setup(context):
     duration = arg('duration').strip()
     launches = node_launches(files, namespace=arg('namespace') or '/',
                              lockstep=_truthy(arg('lockstep')),
-                             duration=float(duration) if duration else None)
+                             duration=float(duration) if duration else None,
+                             composed=_truthy(arg('composed')))
     return [node_action(launch) for launch in launches]
 
 
@@ -82,5 +90,7 @@ def generate_launch_description():
         DeclareLaunchArgument('duration', default_value='',
                               description='lockstep: simulated seconds to run (empty: '
                                           'until stopped)'),
+        DeclareLaunchArgument('composed', default_value='false',
+                              description='run the nodes in one container process'),
         OpaqueFunction(function=_setup),
     ])

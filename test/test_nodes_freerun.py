@@ -2,7 +2,8 @@
 The free-running graph at 1 kHz holds the prescribed bound after T1.
 
 ``fj-run`` runs plant, estimator, controller and trajectory on wall-clock timers for
-``DURATION_S``. The test node records the controller's ``tracking_error`` and
+``DURATION_S``, as separate processes and composed in one container process. The test node
+records the controller's ``tracking_error`` and
 ``performance_bound``; once the bound has reached rho_inf (T1 after the controller's first
 step) every error must lie inside it. The rates the nodes achieved (their own end-of-run
 reports) are printed and only loosely checked: two cores run four 1 kHz Python nodes and
@@ -40,13 +41,15 @@ MARGIN_S = 0.1
 def _rates(output):
     rates = {}
     for line in output.splitlines():
-        m = re.match(r'\[(\w+)\] .*\(([\d.]+) Hz\)', line)
+        # The logger name, not fj-run's prefix: composed, every line is [container]'s.
+        m = re.search(r'\[(\w+)\]: .*\(([\d.]+) Hz\)', line)
         if m:
             rates[m.group(1)] = float(m.group(2))
     return rates
 
 
-def test_free_running_graph_holds_the_bound_after_t1(ros_env):
+@pytest.mark.parametrize('composed', [False, True], ids=['processes', 'composed'])
+def test_free_running_graph_holds_the_bound_after_t1(ros_env, composed):
     perf = load_node(PARAMS, 'controller')['performance']
     # The recorder is a process of its own at the lowest priority: the graph needs both cores.
     dump = subprocess.Popen(['nice', '-n', '19', sys.executable,
@@ -58,7 +61,8 @@ def test_free_running_graph_holds_the_bound_after_t1(ros_env):
                     '--duration', str(DURATION_S), '-p', f'controller.warmup:={WARMUP_S}',
                     # A stall of the machine (> input_timeout) latches a fault; clear it by
                     # itself so that a stall costs a restart of rho, not the whole run.
-                    '-p', 'controller.fault_auto_reset:=0.2'],
+                    '-p', 'controller.fault_auto_reset:=0.2',
+                    *(['--composed'] if composed else [])],
                    ros_env)
     try:
         code = proc.wait(DURATION_S + 30.0)
@@ -71,7 +75,7 @@ def test_free_running_graph_holds_the_bound_after_t1(ros_env):
     data = json.loads(out)
     errors, bounds = data['tracking_error'], data['performance_bound']
     rates = _rates(proc.output)
-    report = [line for line in proc.output.splitlines() if '[controller]' in line]
+    report = [line for line in proc.output.splitlines() if '[controller]:' in line]
     print(f'\nfree-running achieved rates (Hz): {rates}; recorded {len(bounds)} '
           f'performance_bound, {len(errors)} tracking_error messages\n{report[-1]}')
     assert set(rates) >= {'plant', 'estimator', 'controller', 'trajectory'}, proc.output

@@ -14,8 +14,8 @@ import sys
 from node_harness import node_process
 import pytest
 
-from fj_control.cli.run import child_environment, Runner
-from fj_control.graph import check_params, graph, NODES
+from fj_control.cli.run import child_environment, find_executable, Runner
+from fj_control.graph import check_params, CONTAINER, graph, NODES
 from fj_control.params import node_params, ParamsError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,6 +63,44 @@ def test_lockstep_graph_sets_sim_time_lockstep_and_the_plant_end(tmp_path):
     assert files == [DEFAULT, str(path)]
     merged = node_params(files, 'controller', '/j1')
     assert merged['k1'] == 12.0 and merged['use_sim_time'] is True
+
+
+def test_composed_graph_is_one_container_with_every_node_and_its_overrides(tmp_path):
+    separate = graph([DEFAULT], namespace='/j1', lockstep=True, duration=2.0,
+                     overrides=['controller.k1:=12.0'], record=tmp_path / 'bag')
+    composed = graph([DEFAULT], namespace='/j1', lockstep=True, duration=2.0,
+                     overrides=['controller.k1:=12.0'], record=tmp_path / 'bag', composed=True)
+    assert [n.name for n in composed] == ['recorder', 'container']
+    recorder, container = composed
+    assert recorder == separate[0]
+    assert container.members == tuple(separate[1:])
+    assert container.spec.executable == 'container'
+    path = tmp_path / 'container.yaml'
+    path.write_text(container.overrides_file_text())
+    args = container.ros_arguments(path)
+    # No __node remap: in one process it would rename every node.
+    assert args[:6] == ['--nodes', 'plant', 'estimator', 'controller', 'trajectory',
+                        '--ros-args'] and not any(a.startswith('__node') for a in args)
+    files = [args[i + 1] for i, a in enumerate(args) if a == '--params-file']
+    assert files == [DEFAULT, str(path)]
+    # Each node finds its own overrides in the one file, as it did in its own.
+    for member in separate[1:]:
+        got = node_params(files, member.name, '/j1')
+        for name, value in member.parameters().items():
+            assert got[name] == value, (member.name, name)
+    assert node_params(files, 'estimator', '/j1').get('k1') is None
+    assert container.parameters()['plant.end_time'] == 2.0
+
+
+def test_container_refuses_a_bad_node_list(ros_env):
+    exe = str(find_executable(CONTAINER))
+    for nodes, words in ((['plant', 'plant'], ['names a node twice']),
+                         (['plant', 'gripper'], ['invalid choice', 'gripper'])):
+        proc = subprocess.run([exe, '--nodes', *nodes, '--ros-args'], env=ros_env,
+                              capture_output=True, text=True, timeout=30, check=False)
+        assert proc.returncode == 2, proc.stdout + proc.stderr
+        for word in words:
+            assert word in proc.stderr
 
 
 @pytest.mark.parametrize('path', sorted((ROOT / 'config').glob('*.yaml')), ids=lambda p: p.name)
@@ -125,6 +163,22 @@ def test_runner_stops_the_graph_and_fails_when_a_node_fails(ros_env):
         assert runner.procs[name].returncode == 0, text
 
 
+def test_container_fails_with_one_clear_line_when_one_of_its_nodes_does(ros_env):
+    out = io.StringIO()
+    runner = Runner(graph([DEFAULT], lockstep=True, overrides=['controller.k1:=2'],
+                          composed=True), child_environment(ros_env), out=out)
+    try:
+        runner.start()
+        why = runner.wait(30.0)
+    finally:
+        runner.stop()
+    text = out.getvalue()
+    assert why == 'container exited with 1', text
+    fatal = [line for line in text.splitlines() if 'FATAL' in line]
+    assert len(fatal) == 1 and '[controller]' in fatal[0] and 'k1' in fatal[0], text
+    assert 'Traceback' not in text
+
+
 def test_node_help_lists_parameters_and_exits_0(ros_env):
     proc = node_process('plant', [], ros_env)
     proc.stop(0.0)
@@ -146,7 +200,8 @@ def _launch_module():
 def test_launch_file_builds_the_same_graph_as_fj_run():
     module = _launch_module()
     assert callable(module.generate_launch_description)
-    for kwargs in ({}, {'namespace': '/j1', 'lockstep': True, 'duration': 3.0}):
+    for kwargs in ({}, {'namespace': '/j1', 'lockstep': True, 'duration': 3.0},
+                   {'composed': True}):
         got = module.node_launches([DEFAULT], **kwargs)
         assert got == graph([DEFAULT], **kwargs)
     try:

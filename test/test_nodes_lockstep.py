@@ -2,7 +2,8 @@
 A lockstep run of the four nodes reproduces the offline closed loop, bit for bit.
 
 ``fj-run config/default.yaml --lockstep --duration 2`` starts plant, estimator, controller
-and trajectory as separate processes; the test node records ``joint_states`` (stamped: the
+and trajectory as separate processes (and, with ``--composed``, in one container process);
+the test node records ``joint_states`` (stamped: the
 measured state and the torque applied, so every output of every node in the loop) and the
 controller's ``tracking_error``.
 Every one of the 2001 steps must agree with :class:`fj_sim.offline.ClosedLoop` on the same
@@ -34,7 +35,7 @@ def offline():
     return ClosedLoop.from_files(PARAMS).run(DURATION)
 
 
-def lockstep_run(env):
+def lockstep_run(env, composed=False):
     """Run the graph once in lockstep; return the recorded arrays and fj-run's output."""
     ros = Ros('lockstep_recorder')
     try:
@@ -45,7 +46,8 @@ def lockstep_run(env):
         rec = Recorder(ros, {'tracking_error': Float64})
         proc = Process([sys.executable, '-m', 'fj_control.cli.run', *PARAMS, '--no-record',
                         '--lockstep', '--duration', str(DURATION),
-                        '-p', 'plant.min_subscribers:=3'], env)
+                        '-p', 'plant.min_subscribers:=3',
+                        *(['--composed'] if composed else [])], env)
         try:
             matched = wait_until(lambda: rec.matched('tracking_error'), 20.0)
             assert matched, f'the controller did not appear:\n{proc.output}'
@@ -81,8 +83,9 @@ def _steps_per_s(output):
     return '?'
 
 
-def test_lockstep_matches_offline_and_repeats_bit_for_bit(ros_env, offline):
-    first, out1 = lockstep_run(ros_env)
+@pytest.mark.parametrize('composed', [False, True], ids=['processes', 'composed'])
+def test_lockstep_matches_offline_and_repeats_bit_for_bit(ros_env, offline, composed):
+    first, out1 = lockstep_run(ros_env, composed)
     s = offline.signals
     expected = {'q': s['measured_link_angle'], 'theta': s['measured_motor_angle'],
                 'q_rate': s['measured_link_velocity'],
@@ -104,7 +107,7 @@ def test_lockstep_matches_offline_and_repeats_bit_for_bit(ros_env, offline):
         np.testing.assert_allclose(first[name], values, rtol=0, atol=TOLERANCE_RAD,
                                    err_msg=name)
 
-    second, out2 = lockstep_run(ros_env)
+    second, out2 = lockstep_run(ros_env, composed)
     print(f'second run: {_steps_per_s(out2)} steps/s')
     for name in first:
         assert np.array_equal(first[name], second[name]), f'{name} differs between runs'

@@ -12,14 +12,16 @@ Sections (``fj-bench [SECTION ...]``, default all that need no DDS: core offline
 - ``graph``: the free-running graph at 1 kHz (plant, estimator, controller, trajectory,
   recorder) through ``fj-run config/default.yaml config/freerun.yaml --duration S``
   (``--graph-params`` to change the files; ``--graph-duration``,
-  30 s), once per executor (``-p '*.executor:=events|single_threaded'``), side by side:
+  30 s), once per variant, side by side: separate node processes with each executor
+  (``-p '*.executor:=events|single_threaded'``) and the four nodes composed in one process
+  (``--composed``, events executor; ``--graph-variants`` chooses):
   achieved rate and period p50/p99/max per node and the controller's state-to-command
   latency and late share (from the bag's ``loop_timing``, via fj-analyze), CPU per node and
   in total (fj-run's ``cpu.json``), recorded messages lost (the recorder's ``recording``
   record: sequence gaps and received-but-not-written), tracking metrics as a ratio to
   ``fj-simulate`` of the same config over the same controlled time;
 - ``lockstep``: steps per second of ``fj-run --lockstep --duration S`` (``--lockstep-duration``,
-  5 s), recorded (the plant's loop_timing rate);
+  5 s), recorded (the plant's loop_timing rate), separate and ``--composed``;
 - ``soak`` (not in CI): the same graph free-running for ``--soak-duration`` (600 s),
   recorded: each node process's RSS (``/proc/<pid>/status`` VmRSS) every
   ``--soak-interval`` s, its growth from the end of the warm-up to the end (MiB, MiB/min),
@@ -57,9 +59,22 @@ import yaml
 
 from fj_control.resources import config_dir
 
-EXECUTORS = ('events', 'single_threaded')
+#: Graph variants: fj-run arguments of each (the executor of every node, or the four nodes
+#: composed in one container process with the events executor).
+VARIANTS: dict[str, tuple[str, ...]] = {
+    'events': ('-p', '*.executor:=events'),
+    'single_threaded': ('-p', '*.executor:=single_threaded'),
+    'composed': ('--composed', '-p', '*.executor:=events'),
+}
 TIMED = ('plant', 'estimator', 'controller', 'trajectory')
 GRAPH_NODES = (*TIMED, 'recorder')
+#: The processes of a composed graph (:data:`VARIANTS`).
+COMPOSED_PROCESSES = ('container', 'recorder')
+
+
+def processes(variant: str) -> tuple[str, ...]:
+    """Names of the processes fj-run starts for a graph variant (as :func:`node_pids` names)."""
+    return COMPOSED_PROCESSES if '--composed' in VARIANTS[variant] else GRAPH_NODES
 RECORDER_TOPICS = 8
 RECORDER_RATES = (5_000.0, 10_000.0, 20_000.0, 30_000.0, 40_000.0)
 
@@ -325,7 +340,7 @@ def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any
     out.append(figure(label, 'state-to-command latency p99, ms',
                       None if p99 is None else 1e3 * p99, '<=', 1.0))
     nodes = (cpu or {}).get('nodes', {})
-    for node in GRAPH_NODES:
+    for node in (COMPOSED_PROCESSES[:1] if 'container' in nodes else ()) + GRAPH_NODES:
         out.append(figure(label, f'{node}: CPU, cores', nodes.get(node, {}).get('cores')))
     out.append(figure(label, 'CPU total, cores', (cpu or {}).get('total', {}).get('cores'),
                       '<=', 1.2))
@@ -339,15 +354,14 @@ def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any
     return out
 
 
-def _graph_run(args: argparse.Namespace, executor: str, tmp: Path) -> list[Figure]:
-    label = f'graph {executor}'
-    record = tmp / f'graph-{executor}'
+def _graph_run(args: argparse.Namespace, variant: str, tmp: Path) -> list[Figure]:
+    label = f'graph {variant}'
+    record = tmp / f'graph-{variant}'
     files = graph_files(args.graph_params)
     cmd = _module('fj_control.cli.run', *files, '--duration',
-                  f'{args.graph_duration:g}', '--record', str(record),
-                  '-p', f'*.executor:={executor}')
-    log = tmp / f'graph-{executor}.log'
-    status, steady = _run_sampling_cpu(cmd, log, args.graph_duration)
+                  f'{args.graph_duration:g}', '--record', str(record), *VARIANTS[variant])
+    log = tmp / f'graph-{variant}.log'
+    status, steady = _run_sampling_cpu(cmd, log, args.graph_duration, processes(variant))
     if not (record / 'metadata.yaml').is_file():
         return [figure(label, f'fj-run failed (status {status}); see {log}', None)]
     from fj_control.analyze import analyze_bag
@@ -391,9 +405,10 @@ def steady_cores(first: Mapping[str, tuple[float, int]], last: Mapping[str, tupl
             for n in first if n in last and last[n][0] > first[n][0]}
 
 
-def _run_sampling_cpu(cmd: list[str], log: Path, duration: float
+def _run_sampling_cpu(cmd: list[str], log: Path, duration: float,
+                      expected: Sequence[str] = GRAPH_NODES
                       ) -> tuple[int, dict[str, float] | None]:
-    """Run fj-run; return its status and each node's cores in the steady state (or None)."""
+    """Run fj-run; return its status and each process's cores in the steady state (or None)."""
     samples: list[dict[str, tuple[float, int]]] = []
     with open(log, 'wb') as out:
         run = subprocess.Popen(cmd, env=bench_environment(), stdout=out,
@@ -417,7 +432,7 @@ def _run_sampling_cpu(cmd: list[str], log: Path, duration: float
     if len(samples) < 2:
         return status, None
     cores = steady_cores(samples[0], samples[1], os.sysconf('SC_CLK_TCK'))
-    return status, (cores if len(cores) == len(GRAPH_NODES) else None)
+    return status, (cores if set(cores) == set(expected) else None)
 
 
 def graph_files(given: Sequence[str] | None) -> list[str]:
@@ -428,7 +443,7 @@ def graph_files(given: Sequence[str] | None) -> list[str]:
 
 
 def side_by_side(runs: Mapping[str, Sequence[Figure]]) -> list[Figure]:
-    """Merge per-executor figure lists into one list, figure by figure (same order)."""
+    """Merge per-variant figure lists into one list, figure by figure (same order)."""
     merged: list[Figure] = []
     for figures in itertools.zip_longest(*runs.values()):
         merged += [f for f in figures if f is not None]
@@ -437,36 +452,41 @@ def side_by_side(runs: Mapping[str, Sequence[Figure]]) -> list[Figure]:
 
 @section('graph')
 def bench_graph(args: argparse.Namespace) -> list[Figure]:
-    """Run the free-running graph at 1 kHz once per executor; figures interleaved."""
+    """Run the free-running graph at 1 kHz once per variant; figures interleaved."""
     keep = Path(args.keep) if args.keep else None
     with tempfile.TemporaryDirectory(prefix='fj-bench-') as tmp:
         base = keep or Path(tmp)
         base.mkdir(parents=True, exist_ok=True)
-        runs = {e: _graph_run(args, e, base) for e in args.executors}
+        runs = {v: _graph_run(args, v, base) for v in args.graph_variants}
     return side_by_side(runs)
+
+
+def _lockstep_run(args: argparse.Namespace, composed: bool, tmp: Path) -> list[Figure]:
+    label = 'lockstep composed' if composed else 'lockstep'
+    record = tmp / label.replace(' ', '-')
+    log = tmp / f'{record.name}.log'
+    start = time.perf_counter()
+    status = _run(_module('fj_control.cli.run', str(config_dir() / 'default.yaml'),
+                          '--lockstep', '--duration', f'{args.lockstep_duration:g}',
+                          '--record', str(record), *(('--composed',) if composed else ())),
+                  bench_environment(), log, args.lockstep_duration * 10 + 180)
+    wall = time.perf_counter() - start
+    if status != 0 or not (record / 'metadata.yaml').is_file():
+        return [figure(label, f'fj-run --lockstep failed (status {status})', None)]
+    from fj_control.analyze import analyze_bag
+    results = analyze_bag(record).results
+    rate = (results.get('loop_timing') or {}).get('plant', {}).get('rate_hz')
+    steps = int(round(args.lockstep_duration * 1000)) + 1
+    return [figure(label, 'steps per second (plant loop_timing)', rate, '>=', 1500.0),
+            figure(label, f'fj-run wall time for {steps} steps incl. start-up, s', wall),
+            figure(label, 'bound held', results['metrics'].get('bound_held'))]
 
 
 @section('lockstep')
 def bench_lockstep(args: argparse.Namespace) -> list[Figure]:
-    """Measure the steps per second of a recorded lockstep run of the default."""
+    """Measure the steps per second of a recorded lockstep run, separate and composed."""
     with tempfile.TemporaryDirectory(prefix='fj-bench-') as tmp:
-        record = Path(tmp) / 'lockstep'
-        log = Path(tmp) / 'lockstep.log'
-        start = time.perf_counter()
-        status = _run(_module('fj_control.cli.run', str(config_dir() / 'default.yaml'),
-                              '--lockstep', '--duration', f'{args.lockstep_duration:g}',
-                              '--record', str(record)), bench_environment(), log,
-                      args.lockstep_duration * 10 + 180)
-        wall = time.perf_counter() - start
-        if status != 0 or not (record / 'metadata.yaml').is_file():
-            return [figure('lockstep', f'fj-run --lockstep failed (status {status})', None)]
-        from fj_control.analyze import analyze_bag
-        results = analyze_bag(record).results
-    rate = (results.get('loop_timing') or {}).get('plant', {}).get('rate_hz')
-    steps = int(round(args.lockstep_duration * 1000)) + 1
-    return [figure('lockstep', 'steps per second (plant loop_timing)', rate, '>=', 1500.0),
-            figure('lockstep', f'fj-run wall time for {steps} steps incl. start-up, s', wall),
-            figure('lockstep', 'bound held', results['metrics'].get('bound_held'))]
+        return side_by_side({c: _lockstep_run(args, c, Path(tmp)) for c in (False, True)})
 
 
 # -- the recorder --------------------------------------------------------------------------
@@ -566,6 +586,8 @@ def node_pids(parent: int, proc: Path = Path('/proc')) -> dict[str, int]:
         for arg in cmd:
             if arg.startswith(b'__node:='):
                 out[arg.split(b'=', 1)[1].decode()] = int(entry.name)
+        if b'--nodes' in cmd:  # the container runs several nodes and renames none
+            out['container'] = int(entry.name)
     return out
 
 
@@ -758,8 +780,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--graph-params', nargs='+', metavar='FILE',
                    help='graph and soak: params files (default config/default.yaml '
                    'config/freerun.yaml)')
-    p.add_argument('--executors', nargs='+', choices=EXECUTORS, default=list(EXECUTORS),
-                   help='graph: executors to run (default both)')
+    p.add_argument('--graph-variants', nargs='+', choices=VARIANTS, default=list(VARIANTS),
+                   help='graph: events and single_threaded: separate node processes with '
+                   'that executor; composed: the nodes in one container process (default '
+                   'all three)')
     p.add_argument('--keep', metavar='DIR', help='graph: keep the bags and logs in DIR')
     p.add_argument('--lockstep-duration', type=float, default=5.0,
                    help='lockstep: simulated seconds (default 5)')

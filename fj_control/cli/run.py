@@ -13,6 +13,10 @@ run ends on Ctrl-C or SIGTERM, after ``--duration`` seconds, or when a node exit
 node still running then gets SIGINT, and SIGTERM, then SIGKILL, if it does not stop within
 the grace period. The exit status is 0 only if every node exited with 0.
 
+With ``--composed`` plant, estimator, controller and trajectory run in one process, the
+``container`` executable (:mod:`fj_control.nodes.container`), with the same arguments and
+overrides (one overrides file, an entry per node); the recorder stays a process of its own.
+
 With ``--lockstep`` the nodes run on the plant's simulated clock (``use_sim_time``); there
 ``--duration`` is simulated time: the plant finishes after the step at that time, which
 makes a run of given length reproducible bit for bit.
@@ -35,6 +39,7 @@ Examples::
     fj-run config/default.yaml --duration 10 --analyze
     fj-run config/default.yaml config/method_m2.yaml --lockstep --duration 5
     fj-run config/default.yaml -p controller.k1:=12.0 -p '*.step_timeout:=5.0'
+    fj-run config/default.yaml config/freerun.yaml --composed --duration 30
 """
 
 from __future__ import annotations
@@ -308,6 +313,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                    help='override one parameter of one node (NODE * for all); repeatable')
     p.add_argument('--record', metavar='DIR', default=None,
                    help='bag directory to record to (default: runs/<UTC timestamp>)')
+    p.add_argument('--composed', action='store_true',
+                   help='run plant, estimator, controller and trajectory in one process '
+                   '(the container executable; the recorder stays a process of its own)')
     p.add_argument('--no-record', action='store_true', help='do not start the recorder')
     p.add_argument('--analyze', action='store_true',
                    help='after the run, analyse the bag into DIR/analysis (fj-analyze)')
@@ -336,7 +344,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_params(args.params, args.param, namespace=args.namespace)
         launches = graph(args.params, namespace=args.namespace, lockstep=args.lockstep,
                          duration=args.duration if args.lockstep else None,
-                         overrides=args.param, record=record)
+                         overrides=args.param, record=record, composed=args.composed)
         for launch in launches:
             find_executable(launch.spec)
     except (ParamsError, FileNotFoundError) as exc:

@@ -663,34 +663,47 @@ def main(node_cls: type, args: Sequence[str] | None = None) -> int:
 
     As Jazzy's ``main``: ``rclpy.init(args=args)``, the node, spin inside
     ``try/except (KeyboardInterrupt, ExternalShutdownException)``, ``finally`` destroy the
-    node and ``rclpy.try_shutdown()``. One difference: rclpy's own signal handlers are off
-    (``SignalHandlerOptions.NO``); SIGINT and SIGTERM set a flag that the spin loop
-    (``spin_once`` with a timeout) checks, so the context is shut down here, after
-    spinning, never by rclpy's signal thread while a callback publishes. That race made a
-    1 kHz node hang on Ctrl-C every few runs here (the estimator stuck on a futex, SIGTERM
-    ignored too) or die with 'publisher's context is invalid'; a KeyboardInterrupt raised
-    at an arbitrary point of rclpy's executor is no better (it left a node unable to
-    destroy its handles, or surfaced as a pybind11 RuntimeError).
-
-    A node with a ``done`` future (the lockstep plant with ``end_time``) ends when it
-    completes. :class:`StartupError` is logged as one fatal line and gives exit code 1.
-    ``node.report()``, if the node has one, returns a summary that is logged at the end.
+    node and ``rclpy.try_shutdown()``; see :func:`spin_nodes` for the one difference.
     """
     argv = list(sys.argv if args is None else args)
     _cli(node_cls, argv)
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    return spin_nodes([node_cls], argv)
+
+
+def spin_nodes(node_classes: Sequence[type], argv: Sequence[str]) -> int:
+    """
+    Create the nodes in one process and context, spin them in one executor; return exit code.
+
+    rclpy's own signal handlers are off (``SignalHandlerOptions.NO``); SIGINT and SIGTERM set
+    a flag that the spin loop (``spin_once`` with a timeout) checks, so the context is shut
+    down here, after spinning, never by rclpy's signal thread while a callback publishes.
+    That race made a 1 kHz node hang on Ctrl-C every few runs here (the estimator stuck on a
+    futex, SIGTERM ignored too) or die with 'publisher's context is invalid'; a
+    KeyboardInterrupt raised at an arbitrary point of rclpy's executor is no better (it left a
+    node unable to destroy its handles, or surfaced as a pybind11 RuntimeError).
+
+    The process's ROS arguments (``argv``) apply to every node, as in a component container:
+    params-file entries keyed by a node's name reach that node only. The executor is the
+    first node's ``executor`` parameter. A node with a ``done`` future (the lockstep plant
+    with ``end_time``) ends the run when it completes. :class:`StartupError` is logged as one
+    fatal line and gives exit code 1. ``node.report()``, if a node has one, returns a summary
+    that is logged at the end.
+    """
+    rclpy.init(args=list(argv), signal_handler_options=SignalHandlerOptions.NO)
     stop = _Stop()
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     finished = _shutdown_watchdog()
-    node = None
+    nodes: list[Node] = []
     code = 0
+    node_cls = node_classes[0]
     try:
-        node = node_cls()
-        done = getattr(node, 'done', None)
-        executor = make_executor(node)
-        executor.add_node(node)
-        while (stop.signal is None and rclpy.ok()
-               and not (done is not None and done.done())):
+        for node_cls in node_classes:
+            nodes.append(node_cls())
+        done = [d for d in (getattr(n, 'done', None) for n in nodes) if d is not None]
+        executor = make_executor(nodes[0])
+        for node in nodes:
+            executor.add_node(node)
+        while stop.signal is None and rclpy.ok() and not any(d.done() for d in done):
             executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
     except StartupError as exc:
         rclpy.logging.get_logger(getattr(node_cls, 'NODE_NAME', 'node')).fatal(str(exc))
@@ -699,17 +712,18 @@ def main(node_cls: type, args: Sequence[str] | None = None) -> int:
         pass
     finally:
         faulthandler.dump_traceback_later(SHUTDOWN_TIMEOUT_S, exit=True)
-        summary = None
-        if node is not None:
-            timing = getattr(node, 'timing', None)
-            if timing is not None and rclpy.ok() and timing.flush():
-                time.sleep(FLUSH_WAIT_S)  # let DDS deliver the last batch before the writer goes
+        flushed = [rclpy.ok() and n.timing.flush() for n in nodes
+                   if getattr(n, 'timing', None) is not None]
+        if any(flushed):
+            time.sleep(FLUSH_WAIT_S)  # let DDS deliver the last batches before the writers go
+        summaries = []
+        for node in nodes:
             report = getattr(node, 'report', None)
-            summary = report() if report is not None else None
-            name = node.get_logger().name
+            summaries.append((node.get_logger().name, report() if report is not None else None))
             node.destroy_node()
-        if summary:
-            rclpy.logging.get_logger(name).info(summary)
+        for name, summary in summaries:
+            if summary:
+                rclpy.logging.get_logger(name).info(summary)
         rclpy.try_shutdown()
         faulthandler.cancel_dump_traceback_later()
         finished.set()

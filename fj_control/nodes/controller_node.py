@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -84,8 +85,8 @@ class ControllerNode(Node):
 
     NODE_NAME = 'controller'
 
-    def __init__(self):
-        super().__init__(self.NODE_NAME)
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(self.NODE_NAME, **kwargs)
         self.params = SchemaParameters(self, self.NODE_NAME, self._on_change)
         g = self.params.groups
         loop = g['loop']

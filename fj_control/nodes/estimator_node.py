@@ -17,6 +17,7 @@ the controller when its fault is cleared) restarts them from the next sample.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -41,8 +42,8 @@ class EstimatorNode(Node):
 
     NODE_NAME = 'estimator'
 
-    def __init__(self):
-        super().__init__(self.NODE_NAME)
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(self.NODE_NAME, **kwargs)
         self.params = SchemaParameters(self, self.NODE_NAME, self._on_change)
         g = self.params.groups
         loop = g['loop']

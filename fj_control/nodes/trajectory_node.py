@@ -21,6 +21,7 @@ A parameter change acts from the next sample (y_d may jump).
 from __future__ import annotations
 
 import time
+from typing import Any
 
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
@@ -46,8 +47,8 @@ class TrajectoryNode(Node):
 
     NODE_NAME = 'trajectory'
 
-    def __init__(self):
-        super().__init__(self.NODE_NAME)
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(self.NODE_NAME, **kwargs)
         self.params = SchemaParameters(self, self.NODE_NAME, self._on_change)
         g = self.params.groups
         loop = g['loop']

@@ -28,6 +28,7 @@ With ``end_time`` > 0 the node exits once the step at that time has been answere
 from __future__ import annotations
 
 import time
+from typing import Any
 
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -65,8 +66,8 @@ class PlantNode(Node):
 
     NODE_NAME = 'plant'
 
-    def __init__(self):
-        super().__init__(self.NODE_NAME)
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(self.NODE_NAME, **kwargs)
         self.params = SchemaParameters(self, self.NODE_NAME, self._on_change)
         g = self.params.groups
         loop = g['loop']
