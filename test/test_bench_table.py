@@ -93,6 +93,12 @@ def test_graph_figures_from_given_measurements():
     merged = side_by_side({'a': [figure('a', 'x', 1), figure('a', 'y', 2)],
                            'b': [figure('b', 'x', 3)]})
     assert [(f.section, f.name) for f in merged] == [('a', 'x'), ('b', 'x'), ('a', 'y')]
+    # A figure only one run has does not shift the others out of line.
+    merged = side_by_side({'a': [figure('a', 'x', 1), figure('a', 'y', 2)],
+                           'b': [figure('b', 'extra', 0), figure('b', 'x', 3),
+                                 figure('b', 'y', 4)]})
+    assert [(f.section, f.name) for f in merged] == [
+        ('a', 'x'), ('b', 'x'), ('b', 'extra'), ('a', 'y'), ('b', 'y')]
 
 
 def test_bench_environment_is_set_whatever_the_caller_has():

@@ -340,7 +340,7 @@ def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any
     out.append(figure(label, 'state-to-command latency p99, ms',
                       None if p99 is None else 1e3 * p99, '<=', 1.0))
     nodes = (cpu or {}).get('nodes', {})
-    for node in (COMPOSED_PROCESSES[:1] if 'container' in nodes else ()) + GRAPH_NODES:
+    for node in COMPOSED_PROCESSES if 'container' in nodes else GRAPH_NODES:
         out.append(figure(label, f'{node}: CPU, cores', nodes.get(node, {}).get('cores')))
     out.append(figure(label, 'CPU total, cores', (cpu or {}).get('total', {}).get('cores'),
                       '<=', 1.2))
@@ -443,11 +443,20 @@ def graph_files(given: Sequence[str] | None) -> list[str]:
 
 
 def side_by_side(runs: Mapping[str, Sequence[Figure]]) -> list[Figure]:
-    """Merge per-variant figure lists into one list, figure by figure (same order)."""
-    merged: list[Figure] = []
+    """
+    Merge per-variant figure lists into one, figure name by figure name.
+
+    Names in the order they first appear (the lists taken in step); under each name every
+    run's figure of that name, in run order (a composed run has a ``container`` CPU figure
+    the others lack).
+    """
+    names: list[str] = []
     for figures in itertools.zip_longest(*runs.values()):
-        merged += [f for f in figures if f is not None]
-    return merged
+        for f in figures:
+            if f is not None and f.name not in names:
+                names.append(f.name)
+    return [f for name in names for figures in runs.values() for f in figures
+            if f.name == name]
 
 
 @section('graph')
