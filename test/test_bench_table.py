@@ -98,7 +98,7 @@ def test_graph_figures_from_given_measurements():
                            'b': [figure('b', 'extra', 0), figure('b', 'x', 3),
                                  figure('b', 'y', 4)]})
     assert [(f.section, f.name) for f in merged] == [
-        ('a', 'x'), ('b', 'x'), ('b', 'extra'), ('a', 'y'), ('b', 'y')]
+        ('b', 'extra'), ('a', 'x'), ('b', 'x'), ('a', 'y'), ('b', 'y')]
 
 
 def test_bench_environment_is_set_whatever_the_caller_has():

@@ -446,15 +446,19 @@ def side_by_side(runs: Mapping[str, Sequence[Figure]]) -> list[Figure]:
     """
     Merge per-variant figure lists into one, figure name by figure name.
 
-    Names in the order they first appear (the lists taken in step); under each name every
-    run's figure of that name, in run order (a composed run has a ``container`` CPU figure
-    the others lack).
+    Names in the first run's order, a name only a later run has right after the name before
+    it in that run; under each name every run's figure of that name, in run order (a
+    composed run has a ``container`` CPU figure the others lack, and no per-node ones).
     """
     names: list[str] = []
-    for figures in itertools.zip_longest(*runs.values()):
+    for figures in runs.values():
+        at = 0  # a name new in this run goes after the one before it in this run
         for f in figures:
-            if f is not None and f.name not in names:
-                names.append(f.name)
+            if f.name in names:
+                at = names.index(f.name) + 1
+            else:
+                names.insert(at, f.name)
+                at += 1
     return [f for name in names for figures in runs.values() for f in figures
             if f.name == name]
 
