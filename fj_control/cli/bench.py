@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-import itertools
 import json
 import os
 from pathlib import Path
