@@ -25,7 +25,7 @@ PACKAGE = 'fj_control'
 # What the package's build reads; everything else in the repository is left out of the copy.
 SOURCE_ITEMS = ('package.xml', 'setup.py', 'setup.cfg', 'resource', 'fj_control', 'fj_sim',
                 'config', 'launch')
-NODE_EXECUTABLES = ('plant', 'estimator', 'controller', 'trajectory', 'recorder')
+NODE_EXECUTABLES = ('plant', 'estimator', 'controller', 'trajectory', 'recorder', 'container')
 PYTHON_PACKAGES = ('fj_control', 'fj_control/nodes', 'fj_control/cli', 'fj_control/bag',
                    'fj_sim', 'fj_sim/nodes')
 # Variables of an already sourced ROS or colcon workspace would make it an underlay.
