@@ -667,10 +667,23 @@ def main(node_cls: type, args: Sequence[str] | None = None) -> int:
     """
     argv = list(sys.argv if args is None else args)
     _cli(node_cls, argv)
-    return spin_nodes([node_cls], argv)
+    return exit_watched(spin_nodes([node_cls], argv))
 
 
-def spin_nodes(node_classes: Sequence[type], argv: Sequence[str]) -> int:
+def exit_watched(code: int) -> int:
+    """
+    Return ``code``, with the process bound to end within :data:`SHUTDOWN_TIMEOUT_S`.
+
+    For a node's entry point, after :func:`spin_nodes`: if the interpreter's own exit hangs
+    (seen once: a plant that had logged its report and shut its context down still ran 5 s
+    later, until SIGTERM), faulthandler dumps every thread's stack and exits with 1.
+    """
+    faulthandler.dump_traceback_later(SHUTDOWN_TIMEOUT_S, exit=True)
+    return code
+
+
+def spin_nodes(node_classes: Sequence[type], argv: Sequence[str],
+               prepare: Callable[[list[Node]], object] | None = None) -> int:
     """
     Create the nodes in one process and context, spin them in one executor; return exit code.
 
@@ -687,18 +700,21 @@ def spin_nodes(node_classes: Sequence[type], argv: Sequence[str]) -> int:
     first node's ``executor`` parameter. A node with a ``done`` future (the lockstep plant
     with ``end_time``) ends the run when it completes. :class:`StartupError` is logged as one
     fatal line and gives exit code 1. ``node.report()``, if a node has one, returns a summary
-    that is logged at the end.
+    that is logged at the end. ``prepare(nodes)`` runs once they all exist, before spinning.
     """
     rclpy.init(args=list(argv), signal_handler_options=SignalHandlerOptions.NO)
     stop = _Stop()
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     finished = _shutdown_watchdog()
     nodes: list[Node] = []
+    executor = None
     code = 0
     node_cls = node_classes[0]
     try:
         for node_cls in node_classes:
             nodes.append(node_cls())
+        if prepare is not None:
+            prepare(nodes)
         done = [d for d in (getattr(n, 'done', None) for n in nodes) if d is not None]
         executor = make_executor(nodes[0])
         for node in nodes:
@@ -716,6 +732,12 @@ def spin_nodes(node_classes: Sequence[type], argv: Sequence[str]) -> int:
                    if getattr(n, 'timing', None) is not None]
         if any(flushed):
             time.sleep(FLUSH_WAIT_S)  # let DDS deliver the last batches before the writers go
+        if executor is not None:
+            # Now, with nodes and context alive; not at interpreter exit, where a plant
+            # once hung after its context was shut down (the executor's destructor, most
+            # likely: everything before it had finished).
+            executor.shutdown(timeout_sec=1.0)
+            del executor
         summaries = []
         for node in nodes:
             report = getattr(node, 'report', None)
@@ -734,6 +756,7 @@ def spin_nodes(node_classes: Sequence[type], argv: Sequence[str]) -> int:
 
 __all__ = ['CommandParser', 'FIELD_LIMITS', 'JointSample', 'JointStateParser',
            'PolledSubscription', 'SchemaParameters',
-           'StartupError', 'descriptor', 'finite_float', 'main', 'make_executor', 'publisher',
+           'StartupError', 'descriptor', 'exit_watched', 'finite_float', 'main', 'make_executor',
+           'publisher',
            'qos',
            'set_stamp', 'stamp_ns', 'subscription']

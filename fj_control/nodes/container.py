@@ -14,6 +14,11 @@ the nodes' callbacks run one after the other on one core, and one node's crash e
 The ROS arguments apply to every node of the container: params-file entries keyed by a
 node's name (or its full name) reach that node only, ``/**`` entries and ``-p NAME:=VALUE``
 reach all, ``-r __ns:=/NS`` moves all. ``fj-run --composed`` starts the graph this way.
+
+On simulated time (``use_sim_time``, lockstep) the nodes share one time source: every rclpy
+node subscribes ``/clock`` for its own clock, which composed would be one callback per node
+for every step, half of a lockstep step's callbacks; the first node's time source sets every
+node's clock instead (:func:`share_time_source`).
 """
 
 from __future__ import annotations
@@ -22,10 +27,12 @@ import argparse
 from collections.abc import Sequence
 import sys
 
+from rclpy.node import Node
+from rclpy.time_source import CLOCK_TOPIC, TimeSource
 from rclpy.utilities import remove_ros_args
 
 from fj_control.graph import COMPOSABLE
-from fj_control.nodes.common import spin_nodes
+from fj_control.nodes.common import exit_watched, spin_nodes
 from fj_control.nodes.controller_node import ControllerNode
 from fj_control.nodes.estimator_node import EstimatorNode
 from fj_control.nodes.trajectory_node import TrajectoryNode
@@ -34,6 +41,40 @@ from fj_sim.nodes.plant_node import PlantNode
 #: The node class of each node name of :data:`fj_control.graph.COMPOSABLE`.
 NODE_CLASSES = {'plant': PlantNode, 'estimator': EstimatorNode, 'controller': ControllerNode,
                 'trajectory': TrajectoryNode}
+
+
+def _time_source_subscription(node: Node):
+    """Return the ``/clock`` subscription of the node's time source (None: not on sim time)."""
+    for sub in node.subscriptions:
+        if sub.topic_name == CLOCK_TOPIC and isinstance(getattr(sub.callback, '__self__', None),
+                                                        TimeSource):
+            return sub
+    return None
+
+
+def share_time_source(nodes: Sequence[Node]) -> int:
+    """
+    Drive every node's clock from the first node's time source; return subscriptions removed.
+
+    Each other node on simulated time has its clock attached to the first node's
+    :class:`~rclpy.time_source.TimeSource` and its own ``/clock`` subscription destroyed (a
+    node's own ``/clock`` subscriptions, the trajectory's, stay). Its own time source keeps
+    its parameter handling: ``use_sim_time`` set false later still switches that node's clock
+    to system time, and true again back to the shared simulated time. Nothing is done when
+    the first node is not on simulated time.
+    """
+    first = _time_source_subscription(nodes[0]) if nodes else None
+    if first is None:
+        return 0
+    shared = first.callback.__self__
+    removed = 0
+    for node in nodes[1:]:
+        sub = _time_source_subscription(node)
+        if sub is not None:
+            shared.attach_clock(node.get_clock())
+            node.destroy_subscription(sub)
+            removed += 1
+    return removed
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
@@ -56,7 +97,8 @@ def main(args: Sequence[str] | None = None) -> int:
     """Entry point of the ``container`` executable."""
     argv = list(sys.argv if args is None else args)
     chosen = parse_args(remove_ros_args(argv)[1:]).nodes
-    return spin_nodes([NODE_CLASSES[name] for name in chosen], argv)
+    return exit_watched(spin_nodes([NODE_CLASSES[name] for name in chosen], argv,
+                                   share_time_source))
 
 
 if __name__ == '__main__':
