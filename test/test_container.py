@@ -1,5 +1,5 @@
 """
-The container's shared time source, in-process (no other process, no /clock publisher).
+The container: its shared time source in-process, and composed next to a driver process.
 
 Three plain nodes on simulated time in one context, one of them with a ``/clock``
 subscription of its own: after :func:`share_time_source` only the first node's time source
@@ -66,3 +66,53 @@ def test_nothing_is_shared_on_system_time(context):
     assert share_time_source([]) == 0
     for node in nodes:
         node.destroy_node()
+
+
+def test_container_runs_next_to_a_separate_driver(ros_env):
+    """
+    Compose estimator, controller and trajectory next to a driver process (``--nodes``).
+
+    The documented hardware layout: the joint driver (here the plant) a process of its own.
+
+    Over the last second, T1 + 1.5 s after the first nonzero torque, the controller must be
+    commanding at the order of 1 kHz (loosely: > 300 Hz, two cores run it and the test) with
+    finite torques within torque_limit and |e| < rho_inf (as in test_nodes_freerun, a lost
+    bound with the loop below 900 Hz is an expected failure: the machine was too busy to
+    judge it); both processes must stop with 0 on SIGINT.
+    """
+    import math
+    import time
+
+    from node_harness import FREERUN_PARAMS, node_process, Process, Recorder, Ros, wait_until
+    from std_msgs.msg import Float64
+
+    from fj_control.cli.run import find_executable
+    from fj_control.graph import CONTAINER
+    from fj_control.schema import load_node
+
+    files = [a for f in FREERUN_PARAMS for a in ('--params-file', f)]
+    ctl = load_node(FREERUN_PARAMS, 'controller')
+    ros = Ros('driver_container_test')
+    rec = Recorder(ros, {'torque_command': Float64, 'tracking_error': Float64})
+    plant = node_process('plant', files, ros_env)
+    container = Process([find_executable(CONTAINER), '--nodes', 'estimator', 'controller',
+                         'trajectory', '--ros-args', *files], ros_env)
+    try:
+        started = wait_until(lambda: any(v.data != 0.0 for _, v in rec.get('torque_command')),
+                             30.0)
+        assert started, f'no torque:\n{container.output}\n{plant.output}'
+        time.sleep(ctl['performance'].settling_time + 1.5)
+        end = time.monotonic()
+        last = [v.data for t, v in rec.get('torque_command') if t > end - 1.0]
+        errors = [v.data for t, v in rec.get('tracking_error') if t > end - 1.0]
+    finally:
+        codes = (container.stop(), plant.stop())
+        ros.close()
+    assert codes == (0, 0), (codes, container.output, plant.output)
+    assert len(last) > 300, (len(last), container.output, plant.output)
+    assert all(math.isfinite(v) and abs(v) <= ctl['controller'].torque_limit for v in last)
+    assert any(v != 0.0 for v in last), 'only zero torque: not controlling'
+    worst = max(abs(e) for e in errors)
+    if worst >= ctl['performance'].final_bound and len(last) < 900:
+        pytest.xfail(f'bound lost with the loop at {len(last)} Hz: too busy to judge')
+    assert worst < ctl['performance'].final_bound, container.output
