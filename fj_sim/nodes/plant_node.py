@@ -59,6 +59,8 @@ HANDSHAKE_S = 0.2
 WATCH_S = 0.02
 #: Free-running: most periods integrated in one tick before the simulation falls behind.
 MAX_CATCH_UP = 10
+#: Free-running: the sample grid leads the timer's schedule by this share of a period.
+GRID_LEAD = 0.05
 
 
 class PlantNode(Node):
@@ -204,10 +206,16 @@ class PlantNode(Node):
             self._on_command(taken[0], now - max(time.time_ns() - taken[1], 0) * 1e-9)
         if self._origin_ns is None:
             self._wall_start = now
-            # The sample grid leads the timer by a quarter period: a tick a little early
-            # still finds its period due (no skipped tick followed by a double step), and a
-            # sample is a quarter period old when published, not anything up to a period.
-            self._origin_ns = now_ns - self.dt_ns // 4
+            # The sample grid is the timer's schedule (this tick's scheduled time: the next
+            # one's less a period), not this first callback's time, which is late by however
+            # long the executor took; less GRID_LEAD of a period, so that a tick is never
+            # before its sample time. A sample is then GRID_LEAD plus the tick's lateness old
+            # when published (a grid on the first callback's time, a quarter period ahead to
+            # be safe, made it 0.56 ms at the median, composed).
+            scheduled = now_ns + self.timer.time_until_next_call() - self.dt_ns
+            if not now_ns - self.dt_ns < scheduled <= now_ns:
+                scheduled = now_ns  # no usable schedule (more than a period late)
+            self._origin_ns = scheduled - int(self.dt_ns * GRID_LEAD)
             self._publish_free()
             return
         due = (now_ns - self._origin_ns) // self.dt_ns - self.steps
