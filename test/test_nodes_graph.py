@@ -139,22 +139,27 @@ def test_fj_run_refuses_a_relation_error_before_starting_anything(ros_env):
     assert 'k2 = 0.5' in proc.stderr and 'Eq.(59)' in proc.stderr
 
 
-def test_runner_stops_the_graph_and_fails_when_a_node_fails(ros_env):
-    # An integer for a double: fj-run's check refuses it, so the runner is given the graph
-    # directly; rclpy refuses it at start-up, the controller exits 1 with one clear line,
-    # the runner stops the others and reports the failure.
+def _run_until_exit(ros_env, composed):
+    """Run the lockstep graph with ``controller.k1:=2`` (an int for a double) until it stops."""
     out = io.StringIO()
-    runner = Runner(graph([DEFAULT], lockstep=True, overrides=['controller.k1:=2']),
-                    child_environment(ros_env), out=out)
+    runner = Runner(graph([DEFAULT], lockstep=True, overrides=['controller.k1:=2'],
+                          composed=composed), child_environment(ros_env), out=out)
     try:
         runner.start()
         why = runner.wait(30.0)
     finally:
         runner.stop()
-    text = out.getvalue()
+    return runner, why, out.getvalue()
+
+
+def test_runner_stops_the_graph_and_fails_when_a_node_fails(ros_env):
+    # An integer for a double: fj-run's check refuses it, so the runner is given the graph
+    # directly; rclpy refuses it at start-up, the controller exits 1 with one clear line,
+    # the runner stops the others and reports the failure.
+    runner, why, text = _run_until_exit(ros_env, composed=False)
     assert why == 'controller exited with 1', text
     assert runner.exit_code() == 1
-    assert 'controller failed: exit status 1' in out.getvalue()
+    assert 'controller failed: exit status 1' in runner.out.getvalue()  # written by exit_code
     fatal = [line for line in text.splitlines() if line.startswith('[controller]')
              and 'FATAL' in line]
     assert len(fatal) == 1 and 'k1' in fatal[0] and "'2'" in fatal[0], text
@@ -164,15 +169,7 @@ def test_runner_stops_the_graph_and_fails_when_a_node_fails(ros_env):
 
 
 def test_container_fails_with_one_clear_line_when_one_of_its_nodes_does(ros_env):
-    out = io.StringIO()
-    runner = Runner(graph([DEFAULT], lockstep=True, overrides=['controller.k1:=2'],
-                          composed=True), child_environment(ros_env), out=out)
-    try:
-        runner.start()
-        why = runner.wait(30.0)
-    finally:
-        runner.stop()
-    text = out.getvalue()
+    _, why, text = _run_until_exit(ros_env, composed=True)
     assert why == 'container exited with 1', text
     fatal = [line for line in text.splitlines() if 'FATAL' in line]
     assert len(fatal) == 1 and '[controller]' in fatal[0] and 'k1' in fatal[0], text

@@ -93,8 +93,10 @@ SLACK_S = 0.1
 DEAD_S = 0.8
 #: Control after rho reached rho_inf again, checked against the bound.
 HOLD_S = 1.5
-#: How long a reset may be refused after the node is back (its first messages in flight).
-REFUSED_S = 2.0
+#: How long a reset may be refused after the node is back (its first messages in flight), or
+#: after a stall (once: the estimator stalled 1.3 s right after the second recorder started,
+#: and then answered old joint states, rejected as too old, for the rest of a 2 s window).
+REFUSED_S = 5.0
 #: Resets tried before giving up on a restart (each one a warm-up: see the module doc).
 MAX_ATTEMPTS = 10
 #: Faults of a stalled node (all inputs stale at once) tolerated while control is judged.

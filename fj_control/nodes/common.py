@@ -755,8 +755,6 @@ def spin_nodes(node_classes: Sequence[type], argv: Sequence[str],
 
 
 __all__ = ['CommandParser', 'FIELD_LIMITS', 'JointSample', 'JointStateParser',
-           'PolledSubscription', 'SchemaParameters',
-           'StartupError', 'descriptor', 'exit_watched', 'finite_float', 'main', 'make_executor',
-           'publisher',
-           'qos',
-           'set_stamp', 'stamp_ns', 'subscription']
+           'PolledSubscription', 'SchemaParameters', 'StartupError', 'descriptor',
+           'exit_watched', 'finite_float', 'main', 'make_executor', 'publisher', 'qos',
+           'set_stamp', 'spin_nodes', 'stamp_ns', 'subscription']

@@ -212,7 +212,8 @@ class PlantNode(Node):
             # before its sample time. A sample is then GRID_LEAD plus the tick's lateness old
             # when published (a grid on the first callback's time, a quarter period ahead to
             # be safe, made it 0.56 ms at the median, composed).
-            scheduled = now_ns + self.timer.time_until_next_call() - self.dt_ns
+            until = self.timer.time_until_next_call()  # None only for a cancelled timer
+            scheduled = now_ns if until is None else now_ns + until - self.dt_ns
             if not now_ns - self.dt_ns < scheduled <= now_ns:
                 scheduled = now_ns  # no usable schedule (more than a period late)
             self._origin_ns = scheduled - int(self.dt_ns * GRID_LEAD)
