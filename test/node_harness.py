@@ -20,9 +20,10 @@ import time
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import GetParameters, SetParameters
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 
 from fj_control.config.graph import REALTIME, spec
 from fj_control.ros.endpoints import stamp_ns
@@ -42,10 +43,11 @@ DEEP = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100000,
 #: for the free-running tests that start node processes themselves.
 REALTIME_ARGS = [item for name, value in REALTIME.items()
                  for item in ('-p', f'{name}:={str(value).lower()}')]
-#: SCHED_FIFO priority of the test's own DDS and spin threads (``Ros(realtime=True)``, for
-#: the tests of a free-running graph; test/conftest.py runs them in turn): below the
-#: graph's 50 (and its recorder's 40), so that observing never takes CPU from the loop,
-#: and above every ordinary process, so that other load cannot starve what the test sees.
+#: SCHED_FIFO priority of the test's own spin thread, its DDS threads one above
+#: (``Ros(realtime=True)``, for the tests of a free-running graph; test/conftest.py runs
+#: them in turn): below the graph's 50 (and its recorder's 40), so that observing never
+#: takes CPU from the loop, and above every ordinary process, so that other load cannot
+#: starve what the test sees.
 #: (Ordinary threads at nice -20 instead fell behind the 1 kHz topics beside a real-time
 #: graph and, on UDP, lost samples.) Real-time threads share one budget: the kernel throttles
 #: them all for the rest of each second once they used 95 % of it (50 ms stalls of every
@@ -92,6 +94,10 @@ class Ros:
     """
     A private rclpy context with one node spun in a background thread.
 
+    The executor is rclpy's EventsExecutor: it dispatches from C++ at a fraction of the
+    SingleThreadedExecutor's CPU per message (docs/development.md), which is what an observer
+    of five 1 kHz topics has left on two cores beside the graph.
+
     ``realtime``: the observer of a free-running real-time graph (:data:`OBSERVER_PRIORITY`).
     Every other test's observer stays ordinary: one keeping pace with a lockstep graph that
     runs flat out would spend real-time budget that a free-running graph on the other
@@ -100,35 +106,47 @@ class Ros:
 
     def __init__(self, name='fj_test', realtime=False):
         # The participant's threads and the spin thread are created real-time (they inherit
-        # the creating thread's policy); this thread, the test's, returns to its own policy.
-        # Without the privilege all of them stay ordinary.
+        # the creating thread's policy), the DDS threads one priority above the spin thread:
+        # a spin thread working off a backlog never blocks, and at equal SCHED_FIFO priority
+        # it would keep the DDS threads from the sockets, whose best-effort samples are then
+        # lost. This thread, the test's, returns to its own policy. Without the privilege all
+        # of them stay ordinary.
         policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-        if realtime:
-            with contextlib.suppress(PermissionError):
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(OBSERVER_PRIORITY))
+
+        def become(priority):
+            if realtime:
+                with contextlib.suppress(PermissionError):
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        become(OBSERVER_PRIORITY + 1)
         try:
             self.context = rclpy.Context()
             rclpy.init(context=self.context)
             self.node = rclpy.create_node(name, context=self.context)
-            self.executor = SingleThreadedExecutor(context=self.context)
+            self.executor = EventsExecutor(context=self.context)
             self.executor.add_node(self.node)
+            become(OBSERVER_PRIORITY)
+            self._closing = threading.Event()
             self.thread = threading.Thread(target=self._spin, daemon=True)
             self.thread.start()
         finally:
             os.sched_setscheduler(0, policy, param)
 
     def _spin(self):
+        # spin_once in a loop, not spin(): the EventsExecutor's spin() in this thread held
+        # the node, and a create_subscription from the test's thread waited for it forever.
         try:
-            self.executor.spin()
+            while not self._closing.is_set() and self.context.ok():
+                self.executor.spin_once(timeout_sec=0.05)
         except Exception:  # noqa: BLE001 - shutdown races end the thread quietly
             pass
 
     def close(self):
         """Stop spinning and shut the context down."""
+        self._closing.set()
+        self.thread.join(2.0)
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
-        self.thread.join(2.0)
 
     def call(self, srv_type, name, request, timeout=SERVICE_TIMEOUT_S, resend=1.0):
         """
@@ -171,21 +189,32 @@ class Ros:
 
 
 class Recorder:
-    """Messages of some topics as received by the test node: ``(receive time, msg)`` lists."""
+    """
+    Messages of some topics as received by the test node: ``(receive time, msg)`` lists.
+
+    The callbacks keep the serialized messages; :meth:`get` deserializes them (once each) in
+    the caller's thread. A spin thread that deserialized five 1 kHz topics beside a real-time
+    graph fell behind them, and the DDS threads starved behind it lost best-effort samples.
+    """
 
     def __init__(self, ros, topics):
         self.ros = ros
-        self.messages = defaultdict(list)
+        self._raw = defaultdict(list)
+        self._decoded = defaultdict(list)
+        self._types = {}
         self._lock = threading.Lock()
-        self.subs = {name: self.subscribe(name, msg_type) for name, msg_type in topics.items()}
+        self._decode_lock = threading.Lock()
+        self.subs = {}
+        for name, msg_type in topics.items():
+            self.subscribe(name, msg_type)
 
     def subscribe(self, name, msg_type):
         """Add one subscription (reader depth :data:`DEEP`)."""
-        def on_message(msg, name=name):
+        def on_message(data, name=name):
             with self._lock:
-                self.messages[name].append((time.monotonic(), msg))
-        sub = self.ros.node.create_subscription(msg_type, name, on_message, DEEP)
-        self.subs = getattr(self, 'subs', {})
+                self._raw[name].append((time.monotonic(), data))
+        self._types[name] = msg_type
+        sub = self.ros.node.create_subscription(msg_type, name, on_message, DEEP, raw=True)
         self.subs[name] = sub
         return sub
 
@@ -195,8 +224,12 @@ class Recorder:
 
     def get(self, name):
         """Copy of the messages of ``name`` so far."""
-        with self._lock:
-            return list(self.messages[name])
+        with self._decode_lock:
+            decoded = self._decoded[name]
+            with self._lock:
+                raw = self._raw[name][len(decoded):]
+            decoded.extend((t, deserialize_message(data, self._types[name])) for t, data in raw)
+            return list(decoded)
 
     def by_stamp(self, name):
         """``stamp_ns -> msg`` of a stamped topic (the last message of each stamp)."""

@@ -1,7 +1,7 @@
 """
 A stand-in for a ros2_control system, shaped as ros2_control's stock pieces are.
 
-    python ros2_control_driver.py [PARAMS.yaml ...]
+    python ros2_control_driver.py READS.npz [PARAMS.yaml ...]
 
 - **hardware**: the simulated flexible joint (:class:`fj_control.sim.plant.FlexibleJointPlant`
   with the params files' ``plant`` entry) integrated over the real elapsed time of each
@@ -19,7 +19,12 @@ A stand-in for a ros2_control system, shaped as ros2_control's stock pieces are.
 
 Like ros2_control_node's update thread, the process runs SCHED_FIFO at priority
 :data:`PRIORITY` when it may (every thread: it sets the policy before rclpy creates any).
-Stops on SIGINT/SIGTERM; prints a summary line (commands accepted and rejected, cycles).
+Its cycle costs what a C++ driver's would not, and it shares two cores with the graph, so it
+spends little: the plant's written-out RK4 and rclpy's EventsExecutor.
+Stops on SIGINT/SIGTERM; prints a summary line (commands accepted and rejected, cycles) and
+saves its reads to READS.npz (``stamp_ns``, ``effort``: a cycle each, the stamp and the motor
+effort applied), as a hardware log has them. A test judges the driver by that log, not by
+what a reader sharing two cores with the graph happened to receive of ``/joint_states``.
 """
 
 import math
@@ -28,14 +33,15 @@ import signal
 import sys
 import time
 
+import numpy as np
 import rclpy
 from rclpy.clock import Clock, ClockType
+from rclpy.experimental import EventsExecutor
 from rclpy.qos import qos_profile_system_default
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from fj_control.config.schema import load_node
-from fj_control.sim.integrators import integrate
 from fj_control.sim.plant import FlexibleJointPlant
 
 #: The hardware's joints in its own order: an extra (a wrist), the motor, the link.
@@ -50,7 +56,8 @@ PRIORITY = 50
 
 
 def main():
-    files = sys.argv[1:]
+    reads_path, files = sys.argv[1], sys.argv[2:]
+    reads = []
     groups = load_node(files, 'plant')
     plant = FlexibleJointPlant(groups['plant'], groups['link_disturbance'],
                                groups['motor_disturbance'])
@@ -84,13 +91,15 @@ def main():
         state['last'] = now
         if dt > 0.0:
             tau = state['applied']
-            plant.state = integrate(plant.dynamics, state['t'], plant.state, dt, tau,
-                                    max(1, math.ceil(dt / SUBSTEP_S)))
+            plant.state = plant.advance(state['t'], plant.state, dt, tau,
+                                        max(1, math.ceil(dt / SUBSTEP_S)))
             state['t'] += dt
         # read: the state as joint_state_broadcaster publishes it
         q, qd, th, thd = plant.state
         msg = JointState()
-        msg.header.stamp = node.get_clock().now().to_msg()
+        stamp = node.get_clock().now()
+        msg.header.stamp = stamp.to_msg()
+        reads.append((stamp.nanoseconds, state['applied']))
         msg.name = JOINTS
         msg.position = [0.0, th, q]
         msg.velocity = [math.nan, thd, qd]
@@ -104,12 +113,18 @@ def main():
     stop = []
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.append(True))
+    executor = EventsExecutor()
+    executor.add_node(node)
     try:
         while not stop:
-            rclpy.spin_once(node, timeout_sec=0.1)
+            executor.spin_once(timeout_sec=0.1)
     finally:
+        executor.shutdown()
         print(f'driver: {counts["accepted"]} commands accepted, {counts["rejected"]} '
               f'rejected, {counts["cycles"]} cycles; holding {held}', flush=True)
+        stamps, efforts = zip(*reads) if reads else ((), ())
+        np.savez(reads_path, stamp_ns=np.array(stamps, dtype=np.int64),
+                 effort=np.array(efforts, dtype=np.float64))
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -5,10 +5,12 @@ The driver (test/ros2_control_driver.py, a process of its own) is joint_state_br
 plus effort_controllers/JointGroupEffortController over the simulated joint on the wall
 clock: every joint of its hardware in its own order with an extra joint, NaN for the
 interfaces a joint lacks, Float64MultiArray commands ordered by the group's joints, the last
-command held forever. The estimator and trajectory run composed, the controller as a
-process (``command_outputs`` float64 for the trajectory's start and float64_multi_array
-for the driver, ``effort_controller_joints`` the group's), the command watchdog as a process
-(the default command_timeout, 0.1 s), all free-running with the free-running defaults.
+command held forever. The estimator, the controller and the trajectory run composed, in one
+process (the controller's ``command_outputs`` float64 for the trajectory's start and
+float64_multi_array for the driver, ``effort_controller_joints`` the group's), the command
+watchdog as a process (the default command_timeout, 0.1 s), all free-running with the
+free-running defaults. (Composed, not a process each: four 1 kHz Python processes took
+nearly both cores here, and this test's reader, below them, received a few percent.)
 
 Every process runs with fj-run --realtime's options (the driver like ros2_control_node's
 update thread), which hold the loop against other load on the machine.
@@ -17,9 +19,10 @@ Checked: once rho has stayed at rho_inf for :data:`AT_INF_S` since its last rest
 stall of the machine beyond command_timeout restarts it), |e| inside the bound in force over
 that stretch (rho_inf, widened while the torque saturates),
 with commands of the group's layout (the wrist's entry 0, the motor's finite within
-torque_limit); then the controller is killed (SIGKILL) and the driver, which holds the last
-command until then, applies zero within command_timeout + check_period (plus scheduling
-slack) of the last command, and ends at zero (judged on the driver's own stamps); a late
+torque_limit); then the controller's process is killed (SIGKILL) and the driver, which
+holds the last command until then, applies zero within command_timeout + check_period
+(plus scheduling slack) of the last command, and ends at zero (judged on the driver's log of
+its reads); a late
 command of the dead controller is cut again by the watchdog's repeated zero within
 repeat_period.
 """
@@ -32,21 +35,19 @@ import time
 from node_harness import (
     against_bound_in_force,
     FREERUN_PARAMS,
-    node_process,
     Process,
     REALTIME_ARGS,
     Recorder,
     Ros,
     wait_until,
 )
-from sensor_msgs.msg import JointState
+import numpy as np
 from std_msgs.msg import Float64, Float64MultiArray
 
 from fj_control.config.graph import CONTAINER, WATCHDOG
 from fj_control.config.schema import load_node
 from fj_control.config.shells import WatchdogShellParams
 from fj_control.ros.command_outputs import WATCHDOG_MARK
-from fj_control.ros.endpoints import stamp_ns
 from fj_control.tools.cli.run import find_executable
 
 DRIVER = Path(__file__).with_name('ros2_control_driver.py')
@@ -72,26 +73,29 @@ def _marked(msg):
     return bool(msg.layout.dim) and msg.layout.dim[0].label == WATCHDOG_MARK
 
 
-def test_a_ros2_control_driver_is_controlled_and_zeroed_when_the_controller_dies(ros_env):
-    # See the params file for why this test does not run the default.
-    params = [*FREERUN_PARAMS, str(Path(__file__).with_name('params') /
-                                   'pre_hardware_freerun.yaml')]
+def test_a_ros2_control_driver_is_controlled_and_zeroed_when_the_controller_dies(ros_env,
+                                                                                  tmp_path):
+    params = list(FREERUN_PARAMS)
     files = [a for f in params for a in ('--params-file', f)]
     ctl = load_node(params, 'controller')
     rho_inf, limit = ctl['performance'].final_bound, ctl['controller'].torque_limit
     ros = Ros('ros2_control_test', realtime=True)
     rec = Recorder(ros, {'/effort_controller/commands': Float64MultiArray,
-                         '/joint_states': JointState, 'tracking_error': Float64,
-                         'performance_bound': Float64, 'widened_bound': Float64})
-    driver = Process([sys.executable, DRIVER, *params], ros_env)
+                         'tracking_error': Float64, 'performance_bound': Float64,
+                         'widened_bound': Float64})
+    reads_path = tmp_path / 'driver_reads.npz'
+    outputs_file = tmp_path / 'command_outputs.yaml'
+    outputs_file.write_text(
+        'controller:\n  ros__parameters:\n'
+        '    command_outputs: [float64, float64_multi_array]\n'
+        f'    effort_controller_joints: {GROUP}\n')
+    driver = Process([sys.executable, DRIVER, reads_path, *params], ros_env)
     watchdog = Process([find_executable(WATCHDOG), '--ros-args', '-p', f'joints:={GROUP}',
                         *REALTIME_ARGS], ros_env)
-    rest = Process([find_executable(CONTAINER), '--nodes', 'estimator', 'trajectory',
-                    '--ros-args', *files, *REALTIME_ARGS], ros_env)
-    controller = node_process('controller', [
-        *files, *REALTIME_ARGS, '-p', 'command_outputs:=[float64,float64_multi_array]',
-        '-p', f'effort_controller_joints:={GROUP}'], ros_env)
-    procs = (controller, rest, watchdog, driver)
+    controller = Process([find_executable(CONTAINER), '--nodes', 'estimator', 'controller',
+                          'trajectory', '--ros-args', *files, '--params-file', outputs_file,
+                          *REALTIME_ARGS], ros_env)
+    procs = (controller, watchdog, driver)
     try:
         started = wait_until(lambda: any(m.data[1] != 0.0 for _, m in
                                          rec.get('/effort_controller/commands')), 30.0)
@@ -114,32 +118,29 @@ def test_a_ros2_control_driver_is_controlled_and_zeroed_when_the_controller_dies
                    if since - MARGIN_S < t <= end + MARGIN_S]
         killed_ns = time.time_ns()
         controller.proc.kill()
-        # Until the reader has the driver's reads of well after the zero (it may lag them:
-        # below), with joint states of at least ZERO_HELD_S past the deadline.
+        # The driver runs on until ZERO_HELD_S past the zero's deadline.
         until_ns = killed_ns + int((WATCH.command_timeout + WATCH.check_period + SLACK_S
                                     + ZERO_HELD_S) * 1e9)
-        caught_up = wait_until(lambda: any(stamp_ns(m.header.stamp) > until_ns
-                                           for _, m in rec.get('/joint_states')[-10:]), 30.0)
-        assert caught_up, 'no joint states from after the kill'
+        time.sleep(max(0.0, (until_ns - time.time_ns()) * 1e-9))
         log = rec.get('/effort_controller/commands')
-        states = rec_states = rec.get('/joint_states')
     finally:
         if controller.alive():
             controller.proc.kill()
         controller.wait(5.0)
-        codes = (rest.stop(), watchdog.stop(), driver.stop())
+        codes = (watchdog.stop(), driver.stop())
         ros.close()
     outputs = '\n'.join(p.output for p in procs)
-    assert codes == (0, 0, 0), (codes, outputs)
+    assert codes == (0, 0), (codes, outputs)
+    # The driver's own log of its reads (stamp, motor effort applied), a cycle each.
+    with np.load(reads_path) as reads:
+        motor = list(zip(reads['stamp_ns'].tolist(), reads['effort'].tolist()))
+    assert motor and motor[-1][0] > until_ns, (motor[-1:], until_ns, outputs)
 
     # Controlled: the group's layout, and the error inside the bound after T1.
     assert commands, outputs
-    # Commanding at the order of 1 kHz (loosely: > 300 Hz): counted on the driver's stamps,
-    # as changes of the motor effort it applied in the last second before the kill (this
-    # test's reader, sharing two cores with a real-time graph, may lag the topics).
-    applied = sorted((stamp_ns(m.header.stamp), m.effort[list(m.name).index('fj_motor')])
-                     for _, m in rec_states if killed_ns - 10**9 <= stamp_ns(m.header.stamp)
-                     < killed_ns)
+    # Commanding at the order of 1 kHz (loosely: > 300 Hz): counted in the driver's log, as
+    # changes of the motor effort it applied in the last second before the kill.
+    applied = [(t, e) for t, e in motor if killed_ns - 10**9 <= t < killed_ns]
     changes = sum(a[1] != b[1] for a, b in zip(applied, applied[1:]))
     assert changes > 300, (changes, len(applied), outputs)
     assert all(len(m.data) == 2 and m.data[0] == 0.0 for m in commands)
@@ -176,10 +177,7 @@ def test_a_ros2_control_driver_is_controlled_and_zeroed_when_the_controller_dies
 
     # The driver: it held the last command after the controller died (JointGroupEffort
     # Controller's behaviour), until the zero; it applies the zero from then on, held.
-    # Judged on the driver's own stamps (its reads), not on this test's receive times: the
-    # test's reader, taking 1 kHz joint states in Python, may lag them by more than a cycle.
-    motor = sorted((stamp_ns(m.header.stamp), m.effort[list(m.name).index('fj_motor')])
-                   for _, m in states)
+    # Judged on the driver's log, not on this test's receive times.
     # The reads from shortly before the kill (the controller still commanding) on; the first
     # zero among them is the watchdog's.
     after = [(t, e) for t, e in motor if t > killed_ns - KILL_LEAD_NS]
@@ -188,10 +186,12 @@ def test_a_ros2_control_driver_is_controlled_and_zeroed_when_the_controller_dies
     # (Held: one of the last commands; the very last may die with the killed writer before
     # the driver has it.)
     held = after[z0 - 1][1]
-    assert held != 0.0 and held in {m.data[1] for _, m in ours[-20:]}, held
     held_from = z0 - 1
     while held_from > 0 and after[held_from - 1][1] == held:
         held_from -= 1
+    # (The dead controller's: applied from before the kill, or from a command in flight then.)
+    assert held != 0.0 and after[held_from][0] <= killed_ns + DRIVER_JITTER_S * 1e9, \
+        (held, after[held_from][0] - killed_ns)
     held_s = (after[z0][0] - after[held_from][0]) * 1e-9
     # From the read that first showed the last command to the one that first showed the
     # zero: at most the watchdog's age (checked above) plus the zero's transport and a
@@ -204,7 +204,7 @@ def test_a_ros2_control_driver_is_controlled_and_zeroed_when_the_controller_dies
     # After the first zero: a command of the dead controller delivered late (seen once: a
     # stretch of a last command 0.3 s after the kill) is what the watchdog's repeated zero
     # is for: no nonzero stretch outlasts repeat_period (plus a check and the slack); and
-    # the driver ends at zero, held (by the reads this test has: it may have lost some).
+    # the driver ends at zero, held.
     runs, start = [], None
     for t, e in after[z0:]:
         if e != 0.0 and start is None:

@@ -24,18 +24,24 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
-#: SCHED_FIFO priority of the dump: node_harness.OBSERVER_PRIORITY.
+#: SCHED_FIFO priority of the dump's spinning thread (its DDS threads one above):
+#: node_harness.OBSERVER_PRIORITY.
 PRIORITY = 10
 
 
 def main():
     seconds, ready, topics = float(sys.argv[1]), Path(sys.argv[2]), sys.argv[3:]
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PRIORITY))
-    except PermissionError:
-        pass  # an ordinary process: it competes with the load like any other
+    # The DDS threads (created with the node, inheriting its policy) one priority above
+    # this spinning thread, which must not keep them from the sockets (node_harness.Ros).
+    def become(priority):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except PermissionError:
+            pass  # an ordinary process: it competes with the load like any other
+    become(PRIORITY + 1)
     rclpy.init()
     node = rclpy.create_node('topic_dump')
+    become(PRIORITY)
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100000,
                      reliability=ReliabilityPolicy.RELIABLE)
     data = {t: [] for t in topics}
