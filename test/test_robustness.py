@@ -26,6 +26,7 @@ from fj_control.tools.robustness import (
     torque_need,
 )
 
+#: The matrix is run for 4 s: T1 (0.5 s) and the steps at 2 s with 2 s after each.
 #: Cells where the default loses the bound (docs/hardware.md, "What the default cannot do"):
 #: twice the link inertia on the start into sin 2t, and half the stiffness; the loop then
 #: saturates into an oscillation it does not leave (restarts, |e| below 1 rad).
@@ -34,7 +35,7 @@ KNOWN_LOSSES = {('I x2', 'sine'), ('K x0.5', 'sine'), ('K x0.5', 'step')}
 
 @cache
 def matrix():
-    return {(r.row, r.trajectory): r for r in run_matrix(duration=6.0)}
+    return {(r.row, r.trajectory): r for r in run_matrix(duration=4.0)}
 
 
 def test_every_row_is_run_on_its_references():
