@@ -183,14 +183,14 @@ def test_the_plant_rejects_a_stale_or_future_stamped_command(ros):
         now = node.get_clock().now().nanoseconds
         # 0.5 s old with command_timeout 0.2 s: it answers a state long gone
         node._on_command(joint_state(now - 500_000_000, [MOTOR], effort=[3.0]))
-        assert parser.reasons['stale command'] == 1 and node._command == 0.0
+        assert parser.reasons['stale command'] == 1 and node.mode.latest == 0.0
         node._on_command(joint_state(now + 10**9, [MOTOR], effort=[3.0]))
-        assert parser.reasons['stamp in the future'] == 1 and node._command == 0.0
+        assert parser.reasons['stamp in the future'] == 1 and node.mode.latest == 0.0
         node._on_command(joint_state(now, [LINK], effort=[3.0]))
         assert parser.reasons['missing joint'] == 1
         fresh = node.get_clock().now().nanoseconds
         node._on_command(joint_state(fresh, [LINK, MOTOR], effort=[math.nan, 3.0]))
-        assert node._command == 3.0 and parser.stamp_ns == fresh
+        assert node.mode.latest == 3.0 and parser.stamp_ns == fresh
         assert parser.rejected == 3
     finally:
         node.destroy_node()
@@ -201,19 +201,19 @@ def test_the_lockstep_plant_pairs_answers_with_steps_by_stamp(ros):
     dt = node.dt_ns
     applied = []
     node.drive.period = lambda changes: applied.append(changes[0][1])
-    node._publish_step = lambda: None
+    node.mode.publish_step = lambda: None
     try:
-        node.k, node._waiting, node._count = 3, True, 2
+        node.mode.k, node.mode.waiting, node.mode.count = 3, True, 2
         # The answer to step 2, published twice: a duplicate, whatever its value.
         node._on_command(joint_state(2 * dt, [MOTOR], effort=[1.0]))
-        assert applied == [] and node.duplicates == 1 and node._waiting
+        assert applied == [] and node.mode.duplicates == 1 and node.mode.waiting
         node._on_command(joint_state(3 * dt, [MOTOR], effort=[1.0]))
-        assert applied == [1.0] and node.k == 4
+        assert applied == [1.0] and node.mode.k == 4
         # Equal to the last value but stamped for the step waited for: applied (the
         # unstamped rule would have taken it for the duplicate of the step before).
-        node._waiting = True
+        node.mode.waiting = True
         node._on_command(joint_state(4 * dt, [MOTOR], effort=[1.0]))
-        assert applied == [1.0, 1.0] and node.duplicates == 1
+        assert applied == [1.0, 1.0] and node.mode.duplicates == 1
     finally:
         node.destroy_node()
 

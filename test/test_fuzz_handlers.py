@@ -444,12 +444,12 @@ def _plant(ros, seen, data):
         parser = node.command_parser
         for value, expected in commands:
             seen[command_class(value, expected)] += 1
-            held = node._command
+            held = node.mode.latest
             before = snapshot(parser)
             callback(node, 'torque_command')(Float64(data=value))
             check_verdict(parser, before, expected)
             # A rejected command leaves the held one in force.
-            assert node._command == (value if expected is None else held)
+            assert node.mode.latest == (value if expected is None else held)
             run_timers(node)
             applied = node.plant.applied_torque
             assert math.isfinite(applied) and abs(applied) <= LOOP.effort_limit

@@ -64,7 +64,7 @@ def node(ros, monkeypatch, request):
     monkeypatch.setattr(plant_node, 'time_ns', lambda: clocks.wall)
     n.get_clock = lambda: _RosNow(clocks)
     n.inbox = []
-    n.command_poll.take = lambda: n.inbox.pop() if n.inbox else None
+    n.mode.poll.take = lambda: n.inbox.pop() if n.inbox else None
     n.published = []
     n.js_pub.publish = n.published.append
     n.truth_pub.publish = lambda msg: None
@@ -75,7 +75,7 @@ def node(ros, monkeypatch, request):
 
 def _run(node, intervals):
     """Tick after each ``(length ns, [(arrival offset ns, command)])``; return the changes."""
-    node._tick()  # the first sample: nothing to integrate yet
+    node.mode.tick()  # the first sample: nothing to integrate yet
     t = 0
     changes = []
     for length, arrivals in intervals:
@@ -85,7 +85,7 @@ def _run(node, intervals):
             changes.append((t + offset, value))
         node.clocks.advance(length)
         t += length
-        node._tick()
+        node.mode.tick()
     return changes, t
 
 
@@ -151,14 +151,15 @@ def test_ticks_integrate_the_elapsed_time_with_the_torque_held_piecewise(node, m
     # The effort of the sample after the command arrived 0.4 ms into a 1 ms interval: the
     # mean torque over it, 0 for 0.4 ms, then 2.0.
     assert node.published[2].effort[1] == pytest.approx(0.6 * 2.0, rel=1e-12)
-    assert node.overruns == 1 and node.behind_s == 0.0  # the 2.3 s interval (> 10 periods)
+    # the 2.3 s interval (> 10 periods)
+    assert node.mode.overruns == 1 and node.mode.behind_s == 0.0
 
 
 def test_a_stall_beyond_the_integration_limit_falls_behind_the_clock(node, monkeypatch):
     monkeypatch.setattr(plant_node, 'MAX_INTEGRATE_S', 0.05)
     _run(node, [(MS, []), (200 * MS, [])])
     assert node.plant.time == pytest.approx(0.051, rel=1e-12)
-    assert node.behind_s == pytest.approx(0.15, rel=1e-12)
+    assert node.mode.behind_s == pytest.approx(0.15, rel=1e-12)
 
 
 @pytest.mark.parametrize('node', [{'sensors.velocity': 'backward_difference',

@@ -20,8 +20,9 @@ import sys
 import time
 
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64
 
 #: SCHED_FIFO priority of the dump's spinning thread (its DDS threads one above):
@@ -44,11 +45,13 @@ def main():
     become(PRIORITY)
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100000,
                      reliability=ReliabilityPolicy.RELIABLE)
-    data = {t: [] for t in topics}
+    # Serialized messages, deserialized at the end; the EventsExecutor: what a message
+    # costs the dump decides whether it keeps up below the graph (node_harness.Ros).
+    raw = {t: [] for t in topics}
     for t in topics:
-        node.create_subscription(Float64, t, lambda m, t=t: data[t].append(
-            (time.monotonic(), m.data)), qos)
-    executor = SingleThreadedExecutor()
+        node.create_subscription(Float64, t, lambda m, t=t: raw[t].append(
+            (time.monotonic(), m)), qos, raw=True)
+    executor = EventsExecutor()
     executor.add_node(node)
     stop = []
     for s in (signal.SIGINT, signal.SIGTERM):
@@ -57,9 +60,11 @@ def main():
     end = time.monotonic() + seconds
     while time.monotonic() < end and not stop:
         executor.spin_once(timeout_sec=0.05)
+    executor.shutdown()
     node.destroy_node()
     rclpy.try_shutdown()
-    json.dump(data, sys.stdout)
+    json.dump({t: [(at, deserialize_message(m, Float64).data) for at, m in messages]
+               for t, messages in raw.items()}, sys.stdout)
 
 
 if __name__ == '__main__':

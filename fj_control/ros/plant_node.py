@@ -90,7 +90,14 @@ MAX_INTEGRATE_S = 5.0
 STAMP_RESYNC_NS = 1_000_000
 
 class PlantNode(FjNode):
-    """Simulated flexible joint (Eq.(1)) with sensors, free-running or lockstep."""
+    """
+    Simulated flexible joint (Eq.(1)) with sensors; its stepping is :attr:`mode`'s.
+
+    The node owns the physics, the sensors, the command parsing and the publishers; how time
+    advances is a strategy, :class:`FreeRunning` (the timer and the steady clock) or
+    :class:`Lockstep` (the plant is the clock, a step per answered command), chosen by
+    ``lockstep``.
+    """
 
     NODE_NAME = 'plant'
 
@@ -111,65 +118,26 @@ class PlantNode(FjNode):
                                       'run on the /clock this node publishes')
         self.js_pub = publisher(self, JointState, JOINT_STATES_TOPIC)
         self.truth_pub = publisher(self, JointState, DISTURBANCE_TRUE_TOPIC)
-        # Free-running, only the newest command matters, and only at the tick: it is taken
-        # then (no wake-up per command; depth 1, no backlog of stale ones).
         command_type, command_topic = ((JointState, TORQUE_COMMAND_STAMPED_TOPIC)
                                        if g['shell'].command_input == 'stamped'
                                        else (Float64, TORQUE_COMMAND_TOPIC))
-        self.command_poll = None if loop.lockstep else PolledSubscription(self, command_type,
-                                                                          command_topic)
-        self.command_sub = (subscription(self, command_type, command_topic, self._on_command)
-                            if loop.lockstep else self.command_poll)
         # Statistics (report()).
         self.steps = 0
         self.commands = 0
         self.saturated_commands = 0
         self.command_parser = CommandParser(
             self, command_topic, max_age=lambda: self.params.groups['shell'].command_timeout)
-        self.unexpected_commands = 0
-        self.zero_torque_periods = 0
-        self.republished = 0
-        self.duplicates = 0
         self._wall_start: float | None = None
         self._wall_end: float | None = None
         self.done: Future | None = None
-        self._warn_overrun = Throttled(self.get_logger())
         self.timing, self.diagnostics = node_health(
             self, self.NODE_NAME, loop, self.dt, self._status,
             running=lambda: self._wall_start is not None)
         # The interval the sensors' derived velocity spans: a period in lockstep, the real
         # time since the last sample free-running.
         self._sample_dt = self.dt
-        if self.lockstep:
-            self.clock_pub = publisher(self, ClockMsg, '/clock')
-            shell = g['shell']
-            self.end_step = round(shell.end_time / self.dt) if shell.end_time > 0.0 else None
-            if self.end_step is not None:
-                self.done = Future()
-            self.k = 0
-            self._started = False
-            self._matched_at: float | None = None
-            self._waiting = False
-            self._count = 0          # publications of step k
-            self._dups = 0           # duplicates of the last step's answer still possible
-            self._last = 0.0         # command applied at the last step
-            self._first_sent = self._sent_at = self._reported_at = 0.0
-            self._waiting_log = time.monotonic()
-            self._js_msg = self._clock_msg = None
-            self.timer = self.create_timer(WATCH_S, self._watch,
-                                           clock=Clock(clock_type=ClockType.STEADY_TIME))
-        else:
-            self._command = 0.0
-            self._command_at: float | None = None   # monotonic s, for ages
-            self._command_at_ns: int | None = None  # monotonic ns, for the hold
-            self._held_at_ns: int | None = None     # arrival of the command held
-            self._last_tick_ns: int | None = None   # monotonic ns of the last sample
-            self._stamp_ns = 0                      # stamp of the last sample
-            self._stamp_offset_ns: int | None = None  # node clock - monotonic
-            self.ticks = 0
-            self.overruns = 0
-            self.behind_s = 0.0
-            self.timer = self.create_timer(self.dt, self._tick)
+        self.mode: Lockstep | FreeRunning = (Lockstep if self.lockstep else FreeRunning)(
+            self, command_type, command_topic)
         self.get_logger().info(
             f'{"lockstep" if self.lockstep else "free-running"} at {loop.rate_hz:g} Hz '
             f'(dt = {self.dt_ns} ns), joints {self.names}')
@@ -192,9 +160,9 @@ class PlantNode(FjNode):
         if 'nominal' in changed:
             self.model = new['nominal']
 
-    # --- sampling ---------------------------------------------------------------------------
+    # --- sampling and commands --------------------------------------------------------------
 
-    def _sample(self, ns: int) -> tuple[JointState, JointState]:
+    def sample(self, ns: int) -> tuple[JointState, JointState]:
         """joint_states and disturbance_true of the current plant state, stamped ``ns``."""
         plant = self.plant
         q, qd, th, thd = self.sensors.measure(plant.state, self._sample_dt)
@@ -211,14 +179,12 @@ class PlantNode(FjNode):
         truth.effort = [d1, d2]
         return js, truth
 
-    # --- free-running -------------------------------------------------------------------
-
     @property
     def bad_commands(self) -> int:
         """Commands rejected (non-finite, or beyond ``effort_limit``)."""
         return self.command_parser.rejected
 
-    def _on_command(self, msg: Float64, received_at: float | None = None) -> None:
+    def _on_command(self, msg: Float64 | JointState, received_at: int | None = None) -> None:
         # A non-finite command, or one beyond the physical effort_limit, is not used (the
         # last good one is held, zero after command_timeout); one merely above the
         # actuator's torque_limit is clamped by the plant, as offline (counted).
@@ -228,26 +194,86 @@ class PlantNode(FjNode):
         self.commands += 1
         if self.plant.limit(value) != value:
             self.saturated_commands += 1
-        if self.lockstep:
-            self._lockstep_command(value, self.command_parser.stamp_ns)
-        else:
-            self._command = value
-            at_ns = received_at if received_at is not None else monotonic_ns()
-            self._command_at_ns = at_ns
-            self._command_at = at_ns * 1e-9
+        self.mode.command(value, received_at)
 
-    def _tick(self) -> None:
-        # Physics does not wait for a late timer: integrate exactly the monotonic time
-        # elapsed since the previous tick (module docstring), then publish the sample.
+    # --- diagnostics, report, teardown ------------------------------------------------------
+
+    def _status(self) -> tuple[int, str, dict]:
+        values = {'steps': self.steps, 'commands': self.commands,
+                  'rejected_torque_command': self.bad_commands}
+        values.update(self.mode.status_values())
+        values.update(counters('rejected_torque_command', self.command_parser.reasons))
+        new = self.diagnostics.increase('rejected', self.bad_commands)
+        if self._wall_start is None:
+            return WARN, self.mode.NOT_STARTED, values
+        if new:
+            return WARN, f'{new} torque commands rejected', values
+        problem = self.mode.problem()
+        if problem:
+            return WARN, problem, values
+        return OK, 'simulating', values
+
+    def destroy_node(self) -> bool:
+        """Destroy the mode's own entities (a polled subscription), then the node."""
+        self.mode.destroy()
+        return super().destroy_node()
+
+    def report(self) -> str:
+        """Summarise what the node did: periods, achieved rate, commands, problems."""
+        if self._wall_start is None:
+            return 'no period simulated'
+        return self.mode.report()
+
+
+class FreeRunning:
+    """
+    Free-running stepping: a timer, and physics over the steady-clock time between ticks.
+
+    The rules are the module docstring's; this class holds the newest command and its
+    arrival, the command held, the last tick and the stamps' clock offset.
+    """
+
+    NOT_STARTED = 'not started'
+
+    def __init__(self, node: PlantNode, command_type: type, command_topic: str):
+        self.node = node
+        # Only the newest command matters, and only at the tick: it is taken then (no
+        # wake-up per command; depth 1, no backlog of stale ones).
+        self.poll: PolledSubscription | None = PolledSubscription(node, command_type,
+                                                                  command_topic)
+        self.latest = 0.0                         # the newest valid command
+        self.latest_at: float | None = None       # its arrival, monotonic s, for ages
+        self.latest_at_ns: int | None = None      # its arrival, monotonic ns, for the hold
+        self.held_at_ns: int | None = None        # arrival of the command held
+        self.last_tick_ns: int | None = None      # monotonic ns of the last sample
+        self.stamp_ns = 0                         # stamp of the last sample
+        self.stamp_offset_ns: int | None = None   # node clock - monotonic
+        self.ticks = 0
+        self.overruns = 0
+        self.behind_s = 0.0
+        self.zero_torque_periods = 0
+        self._warn_overrun = Throttled(node.get_logger())
+        self.timer = node.create_timer(node.dt, self.tick)
+
+    def command(self, value: float, received_at: int | None) -> None:
+        """Take a valid command that arrived at ``received_at`` (monotonic ns; None: now)."""
+        self.latest = value
+        at_ns = received_at if received_at is not None else monotonic_ns()
+        self.latest_at_ns = at_ns
+        self.latest_at = at_ns * 1e-9
+
+    def tick(self) -> None:
+        """Integrate the monotonic time elapsed since the previous tick; publish the sample."""
+        node = self.node
         now_ns = monotonic_ns()
-        taken = self.command_poll.take()
+        taken = self.poll.take()
         if taken is not None:
             # When it arrived, on the monotonic clock (DDS stamps receipt on the system
             # clock): its age and the instant it starts to act count from then.
-            self._on_command(taken[0], now_ns - max(time_ns() - taken[1], 0))
+            node._on_command(taken[0], now_ns - max(time_ns() - taken[1], 0))
         # The command the plant holds, and the newer one that takes over in this interval.
-        previous = self._held_at_ns
-        arrived = self._command_at_ns if self._command_at_ns != previous else None
+        previous = self.held_at_ns
+        arrived = self.latest_at_ns if self.latest_at_ns != previous else None
         # The stamp is the instant integrated to (now_ns) on the node clock: the monotonic
         # time plus the clocks' offset, taken anew only when the node clock has moved more
         # than STAMP_RESYNC_NS away (an NTP step), so that stamp differences are the
@@ -256,28 +282,28 @@ class PlantNode(FjNode):
         # wrong by the preemption: bracket the node clock's read with a second monotonic one
         # and resync only on a move larger than that uncertainty, or every preemption would
         # shift one stamp (and bring the next within half a period of it).
-        clock_ns = self.get_clock().now().nanoseconds
+        clock_ns = node.get_clock().now().nanoseconds
         read_ns = monotonic_ns() - now_ns
-        if self._stamp_offset_ns is None or \
-                abs(clock_ns - (now_ns + self._stamp_offset_ns)) > STAMP_RESYNC_NS + read_ns:
-            self._stamp_offset_ns = clock_ns - now_ns
-        stamp_ns = max(now_ns + self._stamp_offset_ns, self._stamp_ns + 1)
-        last = self._last_tick_ns
+        if self.stamp_offset_ns is None or \
+                abs(clock_ns - (now_ns + self.stamp_offset_ns)) > STAMP_RESYNC_NS + read_ns:
+            self.stamp_offset_ns = clock_ns - now_ns
+        stamp_ns = max(now_ns + self.stamp_offset_ns, self.stamp_ns + 1)
+        last = self.last_tick_ns
         if last is None:
-            self._wall_start = now_ns * 1e-9
-            self._last_tick_ns, self._stamp_ns = now_ns, stamp_ns
-            self._publish_free()
+            node._wall_start = now_ns * 1e-9
+            self.last_tick_ns, self.stamp_ns = now_ns, stamp_ns
+            self._publish()
             return
         elapsed = now_ns - last
-        if elapsed < self.dt_ns // 2:
+        if elapsed < node.dt_ns // 2:
             # Less than half a period since the last sample (a burst of timer events queued
             # during a stall): publish nothing; the time goes into the next tick's interval.
             return
-        self.timing.mark()
-        self.timing.add(now_ns * 1e-9 - self._command_at if self._command_at is not None
+        node.timing.mark()
+        node.timing.add(now_ns * 1e-9 - self.latest_at if self.latest_at is not None
                         else float('nan'))
         limit = int(MAX_INTEGRATE_S * 1e9)
-        if elapsed > OVERRUN_PERIODS * self.dt_ns:
+        if elapsed > OVERRUN_PERIODS * node.dt_ns:
             self.overruns += 1
             what = f'{elapsed * 1e-6:.1f} ms since the last tick'
             if elapsed > limit:
@@ -288,22 +314,24 @@ class PlantNode(FjNode):
                                'so far)')
         span = min(elapsed, limit)
         start = now_ns - span  # the interval integrated: [start, now)
-        self.drive.elapse(span, self._hold_changes(start, now_ns, previous, arrived))
-        self._held_at_ns = self._command_at_ns
-        self.steps += 1
+        node.drive.elapse(span, self.hold_changes(start, now_ns, previous, arrived))
+        self.held_at_ns = self.latest_at_ns
+        node.steps += 1
         if not self._fresh(now_ns):
             self.zero_torque_periods += 1
         self.ticks += 1
-        self._last_tick_ns, self._stamp_ns = now_ns, stamp_ns
-        self._sample_dt = elapsed * 1e-9
-        self._publish_free()
+        self.last_tick_ns, self.stamp_ns = now_ns, stamp_ns
+        node._sample_dt = elapsed * 1e-9
+        self._publish()
+
+    def _timeout_ns(self) -> int:
+        return int(self.node.params.groups['shell'].command_timeout * 1e9)
 
     def _fresh(self, at_ns: int) -> bool:
-        timeout_ns = int(self.params.groups['shell'].command_timeout * 1e9)
-        return self._command_at_ns is not None and at_ns - self._command_at_ns <= timeout_ns
+        return self.latest_at_ns is not None and at_ns - self.latest_at_ns <= self._timeout_ns()
 
-    def _hold_changes(self, start_ns: int, end_ns: int, previous_ns: int | None,
-                      arrived_ns: int | None) -> list[tuple[int, float]]:
+    def hold_changes(self, start_ns: int, end_ns: int, previous_ns: int | None,
+                     arrived_ns: int | None) -> list[tuple[int, float]]:
         """
         Return the command changes within [start, end) as ``(offset ns, command)``.
 
@@ -312,168 +340,215 @@ class PlantNode(FjNode):
         A command acts from its arrival and is replaced by zero once older than
         ``command_timeout``.
         """
-        timeout_ns = int(self.params.groups['shell'].command_timeout * 1e9)
+        timeout_ns = self._timeout_ns()
         changes: list[tuple[int, float]] = []
         at = None if arrived_ns is None else min(max(arrived_ns, start_ns), end_ns)
         held_until = end_ns if at is None else at
         if previous_ns is not None and previous_ns + timeout_ns < held_until:
             changes.append((max(previous_ns + timeout_ns, start_ns) - start_ns, 0.0))
         if at is not None:
-            changes.append((at - start_ns, self._command))
+            changes.append((at - start_ns, self.latest))
             if arrived_ns + timeout_ns < end_ns:
                 changes.append((max(arrived_ns + timeout_ns, at) - start_ns, 0.0))
         return changes
 
-    def _publish_free(self) -> None:
-        js, truth = self._sample(self._stamp_ns)
-        self.js_pub.publish(js)
-        self.truth_pub.publish(truth)
+    def _publish(self) -> None:
+        js, truth = self.node.sample(self.stamp_ns)
+        self.node.js_pub.publish(js)
+        self.node.truth_pub.publish(truth)
 
-    # --- lockstep ---------------------------------------------------------------------------
+    def status_values(self) -> dict:
+        """Return the mode's own /diagnostics values."""
+        return {'unexpected_commands': 0, 'zero_torque_periods': self.zero_torque_periods,
+                'overruns': self.overruns}
 
-    def _missing_peers(self) -> list[str]:
+    def problem(self) -> str | None:
+        """Return a WARN message once started, or None."""
+        timeout = self.node.params.groups['shell'].command_timeout
+        if self.latest_at is None or monotonic_ns() * 1e-9 - self.latest_at > timeout:
+            return f'no torque_command for {timeout:g} s: zero torque'
+        return None
+
+    def report(self) -> str:
+        """Return the end-of-run summary."""
+        node = self.node
+        wall = (node._wall_end or monotonic_ns() * 1e-9) - node._wall_start
+        tick_rate = self.ticks / wall if wall > 0 else 0.0
+        return (
+            f'free-running: {node.plant.time:.3f} s simulated in {wall:.3f} s, '
+            f'{self.ticks} samples published ({tick_rate:.1f} Hz); commands '
+            f'{node.commands}, zero-torque samples {self.zero_torque_periods}, overruns '
+            f'{self.overruns} ({self.behind_s:.3f} s behind), rejected commands '
+            f'{node.bad_commands}, saturated commands {node.saturated_commands}')
+
+    def destroy(self) -> None:
+        """Destroy the polled subscription (the node does not know it)."""
+        if self.poll is not None:
+            self.poll.destroy()
+            self.poll = None
+
+
+class Lockstep:
+    """
+    Lockstep stepping: the plant is the clock; step k is published, answered, integrated.
+
+    The rules are the module docstring's; this class holds the step, the handshake and the
+    bookkeeping of steps published twice.
+    """
+
+    NOT_STARTED = 'waiting for peers'
+
+    def __init__(self, node: PlantNode, command_type: type, command_topic: str):
+        self.node = node
+        self.sub = subscription(node, command_type, command_topic, node._on_command)
+        self.clock_pub = publisher(node, ClockMsg, '/clock')
+        shell = node.params.groups['shell']
+        self.end_step = round(shell.end_time / node.dt) if shell.end_time > 0.0 else None
+        if self.end_step is not None:
+            node.done = Future()
+        self.k = 0
+        self.started = False
+        self.matched_at: float | None = None
+        self.waiting = False
+        self.count = 0          # publications of step k
+        self.dups = 0           # duplicates of the last step's answer still possible
+        self.last = 0.0         # command applied at the last step
+        self.first_sent = self.sent_at = self.reported_at = 0.0
+        self.waiting_log = time.monotonic()
+        self.js_msg = self.clock_msg = None
+        self.republished = 0
+        self.duplicates = 0
+        self.unexpected_commands = 0
+        self.timer = node.create_timer(WATCH_S, self.watch,
+                                       clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def missing_peers(self) -> list[str]:
+        """Return what the first step still waits for (empty: all matched)."""
+        node = self.node
         missing = []
-        need = self.params.groups['shell'].min_subscribers
-        have = self.js_pub.get_subscription_count()
+        need = node.params.groups['shell'].min_subscribers
+        have = node.js_pub.get_subscription_count()
         if have < need:
             missing.append(f'joint_states subscribers {have}/{need}')
-        if self.command_sub.get_publisher_count() < 1:
+        if self.sub.get_publisher_count() < 1:
             missing.append('a torque_command publisher')
-        own = 1 if self.get_parameter('use_sim_time').value else 0
+        own = 1 if node.get_parameter('use_sim_time').value else 0
         if self.clock_pub.get_subscription_count() < 1 + own:
             missing.append('a /clock subscriber')
         return missing
 
-    def _publish_step(self) -> None:
-        self.timing.mark()
-        ns = self.k * self.dt_ns
-        js, truth = self._sample(ns)
+    def publish_step(self) -> None:
+        """Publish /clock and the sample of step k; wait for its answer."""
+        node = self.node
+        node.timing.mark()
+        ns = self.k * node.dt_ns
+        js, truth = node.sample(ns)
         clock = ClockMsg()
         clock.clock = js.header.stamp
-        self._js_msg, self._clock_msg = js, clock
+        self.js_msg, self.clock_msg = js, clock
         self.clock_pub.publish(clock)
-        self.js_pub.publish(js)
-        self.truth_pub.publish(truth)
+        node.js_pub.publish(js)
+        node.truth_pub.publish(truth)
         now = time.monotonic()
-        self._count = 1
-        self._first_sent = self._sent_at = self._reported_at = now
-        self._waiting = True
+        self.count = 1
+        self.first_sent = self.sent_at = self.reported_at = now
+        self.waiting = True
 
     def _republish(self, now: float) -> None:
-        self.clock_pub.publish(self._clock_msg)
-        self.js_pub.publish(self._js_msg)
-        self._count += 1
+        self.clock_pub.publish(self.clock_msg)
+        self.node.js_pub.publish(self.js_msg)
+        self.count += 1
         self.republished += 1
-        self._sent_at = now
+        self.sent_at = now
 
-    def _watch(self) -> None:
+    def watch(self) -> None:
+        """Start once matched; publish an unanswered step again (steady-clock timer)."""
+        node = self.node
         now = time.monotonic()
-        timeout = self.params.groups['loop'].step_timeout
-        if not self._started:
-            missing = self._missing_peers()
+        timeout = node.params.groups['loop'].step_timeout
+        if not self.started:
+            missing = self.missing_peers()
             if missing:
-                self._matched_at = None
-                if now - self._waiting_log >= timeout:
-                    self._waiting_log = now
-                    self.get_logger().info(f'lockstep: waiting for {", ".join(missing)}')
+                self.matched_at = None
+                if now - self.waiting_log >= timeout:
+                    self.waiting_log = now
+                    node.get_logger().info(f'lockstep: waiting for {", ".join(missing)}')
                 return
-            if self._matched_at is None:
+            if self.matched_at is None:
                 # Matched from this side; give the other sides a moment to match too.
-                self._matched_at = now
-            if now - self._matched_at < HANDSHAKE_S:
+                self.matched_at = now
+            if now - self.matched_at < HANDSHAKE_S:
                 return
-            self._started = True
-            self._wall_start = now
-            self.get_logger().info('lockstep: peers matched, starting at step 0')
-            self._publish_step()
+            self.started = True
+            node._wall_start = now
+            node.get_logger().info('lockstep: peers matched, starting at step 0')
+            self.publish_step()
             return
-        if not self._waiting:
+        if not self.waiting:
             return
-        if now - self._reported_at >= timeout:
-            self._reported_at = now
-            self.get_logger().error(
-                f'lockstep step {self.k} (t = {self.k * self.dt_ns * 1e-9:.6f} s): no '
-                f'torque_command after {now - self._first_sent:.1f} s (torque_command '
-                f'publishers: {self.command_sub.get_publisher_count()}, joint_states '
-                f'subscribers: {self.js_pub.get_subscription_count()}); publishing the step '
+        if now - self.reported_at >= timeout:
+            self.reported_at = now
+            node.get_logger().error(
+                f'lockstep step {self.k} (t = {self.k * node.dt_ns * 1e-9:.6f} s): no '
+                f'torque_command after {now - self.first_sent:.1f} s (torque_command '
+                f'publishers: {self.sub.get_publisher_count()}, joint_states '
+                f'subscribers: {node.js_pub.get_subscription_count()}); publishing the step '
                 'again')
             self._republish(now)
-        elif self.k == 0 and now - self._sent_at >= HANDSHAKE_S:
+        elif self.k == 0 and now - self.sent_at >= HANDSHAKE_S:
             self._republish(now)
 
-    def _lockstep_command(self, value: float, stamp_ns: int | None = None) -> None:
-        if stamp_ns is not None and stamp_ns != self.k * self.dt_ns:
+    def command(self, value: float, received_at: int | None = None) -> None:
+        """Apply the answer to step k over [t_k, t_k+1) and publish step k + 1."""
+        node = self.node
+        stamp_ns = node.command_parser.stamp_ns
+        if stamp_ns is not None and stamp_ns != self.k * node.dt_ns:
             # Stamped: the answer to another step (one published twice) is a duplicate.
             self.duplicates += 1
             return
-        if not self._waiting:
+        if not self.waiting:
             self.unexpected_commands += 1
             return
-        if stamp_ns is None and self._dups > 0 and value == self._last:
+        if stamp_ns is None and self.dups > 0 and value == self.last:
             # The answer to an extra publication of the previous step (same value, cached).
-            self._dups -= 1
+            self.dups -= 1
             self.duplicates += 1
             return
-        self._waiting = False
-        self.drive.period(((0, value),))
-        self.steps += 1
-        self._last = value
-        self._dups = self._count - 1
+        self.waiting = False
+        node.drive.period(((0, value),))
+        node.steps += 1
+        self.last = value
+        self.dups = self.count - 1
         if self.end_step is not None and self.k >= self.end_step:
-            self._wall_end = time.monotonic()
-            self.get_logger().info(f'lockstep: end_time reached after step {self.k}')
-            self.done.set_result(True)
+            node._wall_end = time.monotonic()
+            node.get_logger().info(f'lockstep: end_time reached after step {self.k}')
+            node.done.set_result(True)
             return
         self.k += 1
-        self._publish_step()
+        self.publish_step()
 
-    def _status(self) -> tuple[int, str, dict]:
-        values = {'steps': self.steps, 'commands': self.commands,
-                  'rejected_torque_command': self.bad_commands,
-                  'unexpected_commands': self.unexpected_commands}
-        if not self.lockstep:
-            values.update(zero_torque_periods=self.zero_torque_periods, overruns=self.overruns)
-        values.update(counters('rejected_torque_command', self.command_parser.reasons))
-        new = self.diagnostics.increase('rejected', self.bad_commands)
-        if self._wall_start is None:
-            return WARN, 'waiting for peers' if self.lockstep else 'not started', values
-        if new:
-            return WARN, f'{new} torque commands rejected', values
-        if not self.lockstep:
-            timeout = self.params.groups['shell'].command_timeout
-            if self._command_at is None or monotonic_ns() * 1e-9 - self._command_at > timeout:
-                return WARN, f'no torque_command for {timeout:g} s: zero torque', values
-        return OK, 'simulating', values
+    def status_values(self) -> dict:
+        """Return the mode's own /diagnostics values."""
+        return {'unexpected_commands': self.unexpected_commands}
 
-    def destroy_node(self) -> bool:
-        """Destroy the polled subscription (the node does not know it), then the node."""
-        if self.command_poll is not None:
-            self.command_poll.destroy()
-            self.command_poll = None
-        return super().destroy_node()
+    def problem(self) -> str | None:
+        """Return a WARN message once started, or None."""
+        return None
 
     def report(self) -> str:
-        """Summarise what the node did: periods, achieved rate, commands, problems."""
-        if self._wall_start is None:
-            return 'no period simulated'
-        end = self._wall_end or (time.monotonic() if self.lockstep else monotonic_ns() * 1e-9)
-        wall = end - self._wall_start
-        rate = self.steps / wall if wall > 0 else 0.0
-        if self.lockstep:
-            return (
-                f'lockstep: {self.steps} steps in {wall:.3f} s wall ({rate:.1f} steps/s); '
-                f'republished {self.republished}, duplicate answers dropped '
-                f'{self.duplicates}, unexpected commands {self.unexpected_commands}, '
-                f'rejected commands {self.bad_commands}, saturated commands '
-                f'{self.saturated_commands}')
-        else:
-            tick_rate = self.ticks / wall if wall > 0 else 0.0
-            return (
-                f'free-running: {self.plant.time:.3f} s simulated in {wall:.3f} s, '
-                f'{self.ticks} samples published ({tick_rate:.1f} Hz); commands '
-                f'{self.commands}, zero-torque samples {self.zero_torque_periods}, overruns '
-                f'{self.overruns} ({self.behind_s:.3f} s behind), rejected commands '
-                f'{self.bad_commands}, saturated commands {self.saturated_commands}')
+        """Return the end-of-run summary."""
+        node = self.node
+        wall = (node._wall_end or time.monotonic()) - node._wall_start
+        rate = node.steps / wall if wall > 0 else 0.0
+        return (
+            f'lockstep: {node.steps} steps in {wall:.3f} s wall ({rate:.1f} steps/s); '
+            f'republished {self.republished}, duplicate answers dropped '
+            f'{self.duplicates}, unexpected commands {self.unexpected_commands}, '
+            f'rejected commands {node.bad_commands}, saturated commands '
+            f'{node.saturated_commands}')
+
+    def destroy(self) -> None:
+        """Nothing beyond the node's own entities."""
 
 
 def main(args=None) -> int:
