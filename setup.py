@@ -40,13 +40,13 @@ setup(
     entry_points={
         'console_scripts': [
             # ROS 2 nodes (ros2 run fj_control <name>)
-            'plant = fj_control.ros.plant_node:main',
-            'estimator = fj_control.ros.estimator_node:main',
-            'controller = fj_control.ros.controller_node:main',
-            'trajectory = fj_control.ros.trajectory_node:main',
+            'plant = fj_control.ros.entry:plant',
+            'estimator = fj_control.ros.entry:estimator',
+            'controller = fj_control.ros.entry:controller',
+            'trajectory = fj_control.ros.entry:trajectory',
             'recorder = fj_control.bag.recorder_node:main',
-            'container = fj_control.ros.container:main',
-            'command_watchdog = fj_control.ros.watchdog_node:main',
+            'container = fj_control.ros.entry:container',
+            'command_watchdog = fj_control.ros.entry:command_watchdog',
             # Command-line tools
             'fj-simulate = fj_control.tools.cli.simulate:main',
             'fj-paper = fj_control.tools.cli.paper:main',

@@ -41,6 +41,10 @@ WARMUP_S = 1.0
 #: Generous: the achieved rate only has to show the loop ran at the order of 1 kHz.
 MIN_RATE_HZ = 200.0
 MARGIN_S = 0.1
+#: The graph's rate (config/default.yaml's rate_hz).
+RATE_HZ = load_node(PARAMS, 'plant')['loop'].rate_hz
+#: The bound held at rho_inf over at least this much control (counted in steps), s.
+MIN_AT_INF_S = 0.5
 
 
 def _rates(output):
@@ -116,11 +120,17 @@ def test_free_running_graph_holds_the_bound_after_t1(ros_env, tmp_path, composed
     # Each against the bound in force: the widened one while the torque saturates.
     after = against_bound_in_force([(t, v) for t, v in errors if t > reached + MARGIN_S],
                                    data['widened_bound'], perf.final_bound)
-    controlled = errors[-1][0] - reached
+    # How long the bound stayed at rho_inf, from the steps received (not from this reader's
+    # receive times, which a dump starved below the graph compresses into its catch-up at
+    # the end): the controller steps once per joint state, and the plant publishes at most
+    # one per half period, so n steps span at least n half periods.
+    steps_at_inf = len(bounds) - start
+    controlled = steps_at_inf * 0.5 / RATE_HZ
     worst = max(e for e, _ in after)
-    print(f'bound at rho_inf for {controlled:.2f} s: {len(after)} errors checked, max |e| '
-          f'{worst:.3g} rad (rho_inf = {perf.final_bound} rad, widened to at most '
-          f'{max(b for _, b in after):.3g} rad)')
-    assert controlled > 1.0 and len(after) > MIN_RATE_HZ * (controlled - MARGIN_S) * 0.5
+    print(f'bound at rho_inf for at least {controlled:.2f} s ({steps_at_inf} steps '
+          f'received): {len(after)} errors checked, max |e| {worst:.3g} rad (rho_inf = '
+          f'{perf.final_bound} rad, widened to at most {max(b for _, b in after):.3g} rad)')
+    assert controlled >= MIN_AT_INF_S and len(after) >= 0.5 * steps_at_inf, \
+        (controlled, len(after), steps_at_inf)
     outside = [(e, b) for e, b in after if e >= b]
     assert not outside, (outside[:5], '\n'.join(report))

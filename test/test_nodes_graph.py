@@ -8,10 +8,11 @@ its node list from the same :func:`fj_control.config.graph.graph` as fj-run.
 import importlib.util
 import io
 from pathlib import Path
+import signal
 import subprocess
 import sys
 
-from node_harness import node_process
+from node_harness import node_process, wait_until
 import pytest
 
 from fj_control.config.graph import check_params, CONTAINER, graph, NODES
@@ -151,6 +152,34 @@ def _run_until_exit(ros_env, composed):
     finally:
         runner.stop()
     return runner, why, out.getvalue()
+
+
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_a_node_stopped_while_it_starts_exits_0_without_a_traceback(ros_env, signum):
+    # Signalled as soon as the process catches SIGTERM (the entry point's handlers), while
+    # it still imports rclpy (a second or more), where Python's default SIGINT handler
+    # raises KeyboardInterrupt inside an import. Nothing has started then: no line logged.
+    proc = subprocess.Popen([find_executable(NODES[0]), '--ros-args', '--params-file',
+                             DEFAULT], env=ros_env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_until(lambda: _catches(proc.pid, signal.SIGTERM), 30.0, 0.001)
+        proc.send_signal(signum)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0 and not (out + err).strip(), (proc.returncode, out, err)
+
+
+def _catches(pid, signum):
+    """Whether process ``pid`` has a handler for ``signum`` (its SigCgt mask)."""
+    try:
+        status = Path(f'/proc/{pid}/status').read_text()
+    except FileNotFoundError:
+        return False
+    mask = next(int(line.split()[1], 16) for line in status.splitlines()
+                if line.startswith('SigCgt:'))
+    return bool(mask >> (signum - 1) & 1)
 
 
 def test_runner_stops_the_graph_and_fails_when_a_node_fails(ros_env):

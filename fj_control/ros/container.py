@@ -27,6 +27,7 @@ import argparse
 from collections.abc import Sequence
 import importlib
 import sys
+from typing import NoReturn
 
 from rclpy.node import Node
 from rclpy.time_source import CLOCK_TOPIC, TimeSource
@@ -34,7 +35,7 @@ from rclpy.utilities import remove_ros_args
 
 from fj_control.config.graph import COMPOSABLE
 from fj_control.config.schema import REGISTRY
-from fj_control.ros.runtime import exit_watched, spin_nodes
+from fj_control.ros.runtime import end_process, spin_nodes
 
 
 def node_class(name: str) -> type:
@@ -97,12 +98,12 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     return args
 
 
-def main(args: Sequence[str] | None = None) -> int:
-    """Entry point of the ``container`` executable."""
+def main(args: Sequence[str] | None = None) -> NoReturn:
+    """Entry point of the ``container`` executable (ends the process: ``end_process``)."""
     argv = list(sys.argv if args is None else args)
     chosen = parse_args(remove_ros_args(argv)[1:]).nodes
-    return exit_watched(spin_nodes([NODE_CLASSES[name] for name in chosen], argv,
-                                   share_time_source))
+    end_process(spin_nodes([NODE_CLASSES[name] for name in chosen], argv,
+                           share_time_source))
 
 
 if __name__ == '__main__':

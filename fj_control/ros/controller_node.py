@@ -68,7 +68,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, NoReturn
 
 from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import JointState
@@ -785,6 +785,6 @@ class FreeRunning:
         self.polls = {}
 
 
-def main(args=None) -> int:
+def main(args=None) -> NoReturn:
     """Entry point of the ``controller`` executable."""
-    return node_main(ControllerNode, args)
+    node_main(ControllerNode, args)

@@ -22,7 +22,7 @@ filters from the next sample, as at start-up.
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, NoReturn
 
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
@@ -173,6 +173,6 @@ class EstimatorNode(ManagedNode):
             f'filter restarts {self.restarts}')
 
 
-def main(args=None) -> int:
+def main(args=None) -> NoReturn:
     """Entry point of the ``estimator`` executable."""
-    return node_main(EstimatorNode, args)
+    node_main(EstimatorNode, args)

@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import time
 from time import monotonic_ns, time_ns
-from typing import Any
+from typing import Any, NoReturn
 
 from rclpy.clock import Clock, ClockType
 from rclpy.task import Future
@@ -551,9 +551,9 @@ class Lockstep:
         """Nothing beyond the node's own entities."""
 
 
-def main(args=None) -> int:
+def main(args=None) -> NoReturn:
     """Entry point of the ``plant`` executable."""
-    return node_main(PlantNode, args)
+    node_main(PlantNode, args)
 
 
 __all__ = ['main', 'PlantNode']

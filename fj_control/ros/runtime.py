@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable, Sequence
+import contextlib
 import faulthandler
 import os
 import signal
 import sys
 import threading
 import time
-from typing import Any
+from typing import Any, NoReturn
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -95,28 +96,34 @@ def make_executor(node: Node) -> Any:
     return SingleThreadedExecutor()
 
 
-def main(node_cls: type, args: Sequence[str] | None = None) -> int:
+def main(node_cls: type, args: Sequence[str] | None = None) -> NoReturn:
     """
-    Run one node until Ctrl-C, SIGTERM or shutdown, the Jazzy way; return the exit code.
+    Run one node until Ctrl-C, SIGTERM or shutdown, the Jazzy way; end with the exit code.
 
     As Jazzy's ``main``: ``rclpy.init(args=args)``, the node, spin inside
     ``try/except (KeyboardInterrupt, ExternalShutdownException)``, ``finally`` destroy the
-    node and ``rclpy.try_shutdown()``; see :func:`spin_nodes` for the one difference.
+    node and ``rclpy.try_shutdown()``; see :func:`spin_nodes` for the one difference, and
+    :func:`end_process` for how the process ends.
     """
     argv = list(sys.argv if args is None else args)
     _cli(node_cls, argv)
-    return exit_watched(spin_nodes([node_cls], argv))
+    end_process(spin_nodes([node_cls], argv))
 
 
-def exit_watched(code: int) -> int:
+def end_process(code: int) -> NoReturn:
     """
-    Return ``code``, with the process bound to end within :data:`SHUTDOWN_TIMEOUT_S`.
+    End the process with ``code`` now, without the interpreter's finalization.
 
-    For a node's entry point, after :func:`spin_nodes`: if the interpreter's own exit hangs
-    (docs/failures.md, "Stopping"), faulthandler dumps every thread's stack and exits with 1.
+    For a node's entry point, after :func:`spin_nodes` has shut the executor, the nodes and
+    the context down: what is left for the interpreter's exit is destructors of rclpy's C++
+    objects, and there a node process hung in C until a watchdog ended it with 1
+    (docs/failures.md, "Stopping"). Python's streams are flushed first; the nodes keep no
+    other state that an exit handler would save.
     """
-    faulthandler.dump_traceback_later(SHUTDOWN_TIMEOUT_S, exit=True)
-    return code
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 def start_realtime(nodes: Sequence[FjNode]) -> realtime.IdleCollector | None:

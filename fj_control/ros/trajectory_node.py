@@ -44,7 +44,7 @@ A parameter change acts from the next sample (y_d may jump).
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, NoReturn
 
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -302,6 +302,6 @@ class TrajectoryNode(ManagedNode):
                 f'{self.follower.accepted}, refused {self.refused}')
 
 
-def main(args=None) -> int:
+def main(args=None) -> NoReturn:
     """Entry point of the ``trajectory`` executable."""
-    return node_main(TrajectoryNode, args)
+    node_main(TrajectoryNode, args)

@@ -31,7 +31,7 @@ timeout of its own, that stays the last line.
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, NoReturn
 
 from fj_control.ros.base import FjNode
 from fj_control.ros.command_outputs import make_adapter
@@ -128,6 +128,6 @@ class CommandWatchdogNode(FjNode):
                 'zeros published')
 
 
-def main(args=None) -> int:
+def main(args=None) -> NoReturn:
     """Entry point of the ``command_watchdog`` executable."""
-    return node_main(CommandWatchdogNode, args)
+    node_main(CommandWatchdogNode, args)
