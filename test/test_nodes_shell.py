@@ -414,12 +414,14 @@ def test_free_running_plant_applies_commands_and_times_them_out(ros, ros_env, an
         assert applied_now() == 0.0
         assert wait_until(cmd.get_subscription_count, 10.0)
         # Rejected, never applied (the plant keeps only the latest command: one at a time).
-        for _ in range(20):
+        # Sent until the plant says so, up to 10 s: the plant's side of the match may come
+        # later than this side's (a loaded CI machine lost the 1 s this loop had before).
+        for _ in range(200):
             cmd.publish(Float64(data=float('nan')))
             if wait_until(lambda: 'non-finite' in proc.output, 0.05):
                 break
         assert applied_now() == 0.0 and proc.alive()
-        for _ in range(60):
+        for _ in range(1000):
             cmd.publish(Float64(data=0.5))
             if wait_until(lambda: applied_now() == 0.5, 0.01):
                 break

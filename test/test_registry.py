@@ -7,6 +7,8 @@ from pathlib import Path
 from fj_control.config.graph import COMPOSABLE, NODES, RECORDER, shell_groups
 from fj_control.config.schema import LOOP_NODES, node_groups, REGISTRY
 from fj_control.config.topics import TIMED_NODES
+from fj_control.ros import entry as fj_entry
+from fj_control.ros.entry import MODULES as ENTRY_MODULES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,13 +26,24 @@ def _console_scripts():
 
 
 def test_every_registered_node_installs_as_its_executable():
+    # The ROS layer's executables start through fj_control.ros.entry (quiet on a stop while
+    # importing), which runs the registered module's main; the others run it directly.
     scripts = _console_scripts()
     for name, entry in REGISTRY.items():
         module, cls = entry.node_class.split(':')
-        assert scripts.get(entry.executable) == f'{module}:main', name
+        if module.startswith('fj_control.ros.'):
+            assert scripts.get(entry.executable) == f'fj_control.ros.entry:{entry.executable}'
+            assert ENTRY_MODULES[entry.executable] == module, name
+            assert callable(getattr(fj_entry, entry.executable))
+        else:
+            assert scripts.get(entry.executable) == f'{module}:main', name
         node_cls = getattr(importlib.import_module(module), cls)
         assert node_cls.__module__ == module
         assert getattr(node_cls, 'NODE_NAME', name) == name
+    assert scripts['container'] == 'fj_control.ros.entry:container'
+    ros_executables = {e.executable for e in REGISTRY.values()
+                       if e.node_class.startswith('fj_control.ros.')}
+    assert set(ENTRY_MODULES) == ros_executables | {'container'}
 
 
 def test_the_graph_container_and_telemetry_follow_the_registry():

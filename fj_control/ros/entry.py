@@ -13,35 +13,46 @@ import importlib
 import os
 import signal
 
+#: Executable -> the module whose ``main`` it runs (the node registry's modules;
+#: test_registry keeps them equal).
+MODULES = {
+    'plant': 'fj_control.ros.plant_node',
+    'estimator': 'fj_control.ros.estimator_node',
+    'controller': 'fj_control.ros.controller_node',
+    'trajectory': 'fj_control.ros.trajectory_node',
+    'container': 'fj_control.ros.container',
+    'command_watchdog': 'fj_control.ros.watchdog_node',
+}
+
 
 def _stopped_before_start(signum, frame):
     os._exit(0)
 
 
-def _run(module: str) -> None:
+def _run(executable: str) -> None:
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, _stopped_before_start)
-    importlib.import_module(f'fj_control.ros.{module}').main()
+    importlib.import_module(MODULES[executable]).main()
 
 
 def plant() -> None:
     """Run the ``plant`` executable."""
-    _run('plant_node')
+    _run('plant')
 
 
 def estimator() -> None:
     """Run the ``estimator`` executable."""
-    _run('estimator_node')
+    _run('estimator')
 
 
 def controller() -> None:
     """Run the ``controller`` executable."""
-    _run('controller_node')
+    _run('controller')
 
 
 def trajectory() -> None:
     """Run the ``trajectory`` executable."""
-    _run('trajectory_node')
+    _run('trajectory')
 
 
 def container() -> None:
@@ -51,4 +62,4 @@ def container() -> None:
 
 def command_watchdog() -> None:
     """Run the ``command_watchdog`` executable."""
-    _run('watchdog_node')
+    _run('command_watchdog')
