@@ -7,9 +7,10 @@
 #                                            (or OFF, with ROS_STATIC_PEERS) switches it for a
 #                                            deployment on several hosts (docs/deployment.md)
 #   RMW_IMPLEMENTATION=rmw_fastrtps_cpp      the middleware requirements/jazzy.txt installs
-#   FASTDDS_BUILTIN_TRANSPORTS=UDPv4         unless set: loopback UDP, not shared memory, between
-#                                            the processes (a SIGKILLed peer's shared-memory
-#                                            port stalls the others' writers: docs/failures.md)
+#   FASTDDS_BUILTIN_TRANSPORTS=UDPv4         unless set: UDP, not shared memory, whose port of
+#                                            a SIGKILLed peer stalls the others' writers; acts
+#                                            with SUBNET only (under LOCALHOST rmw_fastrtps
+#                                            sets shared memory + UDP itself: docs/failures.md)
 #   ROS_DOMAIN_ID                            FJ_DOMAIN_ID if set, else derived from this
 #                                            shell's process id (1..100), so that concurrent
 #                                            sessions on one machine do not see each other

@@ -169,9 +169,10 @@ class NodeLaunch:
 
 
 #: ``FASTDDS_BUILTIN_TRANSPORTS`` of the graph's processes unless the environment sets it
-#: (scripts/env.sh, fj-run, fj-bench): loopback UDP instead of Fast DDS's default shared
-#: memory, whose port of a SIGKILLed peer stalls the surviving writers for a second or more
-#: (docs/failures.md); a controller must not go silent because a recorder died.
+#: (scripts/env.sh, fj-run, fj-bench): UDP instead of Fast DDS's default shared memory, whose
+#: port of a SIGKILLed peer stalls the surviving writers for a second or more. It acts with
+#: discovery range SUBNET only: under LOCALHOST rmw_fastrtps installs shared memory + UDP
+#: itself (docs/failures.md).
 FASTDDS_TRANSPORTS = 'UDPv4'
 
 #: ``realtime=True``: the ``realtime.*`` values of every node (:class:`RealtimeParams`).
