@@ -115,10 +115,11 @@ def end_process(code: int) -> NoReturn:
     End the process with ``code`` now, without the interpreter's finalization.
 
     For a node's entry point, after :func:`spin_nodes` has shut the executor, the nodes and
-    the context down: what is left for the interpreter's exit is destructors of rclpy's C++
-    objects, and there a node process hung in C until a watchdog ended it with 1
-    (docs/failures.md, "Stopping"). Python's streams are flushed first; the nodes keep no
-    other state that an exit handler would save.
+    the context down and destroyed the context (its DDS participant deleted): what is left
+    for the interpreter's exit is destructors of rclpy's C++ objects, and there a node process
+    hung in C until a watchdog ended it with 1 (docs/failures.md, "Stopping"). Python's
+    streams are flushed first; the nodes keep no other state that an exit handler would
+    save.
     """
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
@@ -233,6 +234,10 @@ def spin_nodes(node_classes: Sequence[type], argv: Sequence[str],
             if summary:
                 rclpy.logging.get_logger(name).info(summary)
         rclpy.try_shutdown()
+        # The context's participant is deleted here, not left to the process's end: a
+        # participant that is not deleted leaves its shared-memory port to its peers as a
+        # killed process does, and their writers stall on it (docs/failures.md).
+        rclpy.get_default_context().destroy()
         faulthandler.cancel_dump_traceback_later()
         finished.set()
         for s, handler in previous.items():
