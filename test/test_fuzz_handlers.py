@@ -244,7 +244,11 @@ def joint_state_spec(draw, stream, stamps=True, kind=None):
         values[f] = []
         expected = f'empty {f}' if f in required else None
     elif kind == 'stamp in the future':
-        offset = draw(st.sampled_from([int(LOOP.stamp_future_tolerance * 1e9) + 10_000_000,
+        # A second past the tolerance: the node judges the stamp against its clock a moment
+        # after it is made, and this process, beside a real-time graph on the other worker,
+        # can be held for tens of ms in between (10 ms past it failed once; real-time
+        # throttling leaves ordinary tasks 50 ms of every second, so no hold lasts 1 s).
+        offset = draw(st.sampled_from([int(LOOP.stamp_future_tolerance * 1e9) + 10**9,
                                        3_600 * 10**9]))
         expected = kind
     elif kind == 'stamp too old':
