@@ -460,8 +460,10 @@ def test_lockstep_plant_publishes_an_unanswered_step_again_and_drops_duplicates(
         assert wait_until(lambda: copies(0), 20.0), proc.output
         # Unanswered: step 0 comes again (0.2 s handshake, then the error after 0.5 s).
         assert wait_until(lambda: 'publishing the step again' in proc.output, 5.0), proc.output
+        # By then it has been published at least 3 times (0, 0.2 and 0.4 s); this reader,
+        # an ordinary thread beside a CPU hog, may have taken fewer of them yet.
+        assert wait_until(lambda: len(copies(0)) >= 3, 5.0), len(copies(0))
         first = copies(0)
-        assert len(first) >= 3
         assert all(list(m.position) == list(first[0].position) for m in first)
         cmd.publish(Float64(data=1.5))
         cmd.publish(Float64(data=1.5))   # the answer to a second publication of step 0

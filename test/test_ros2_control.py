@@ -189,8 +189,10 @@ def test_a_ros2_control_driver_is_controlled_and_zeroed_when_the_controller_dies
     held_from = z0 - 1
     while held_from > 0 and after[held_from - 1][1] == held:
         held_from -= 1
-    # (The dead controller's: applied from before the kill, or from a command in flight then.)
-    assert held != 0.0 and after[held_from][0] <= killed_ns + DRIVER_JITTER_S * 1e9, \
+    # (The dead controller's: applied from before the kill, or from a command in flight then,
+    # which reaches the driver before the watchdog's zero can: within command_timeout. Beside
+    # a CPU hog one arrived 34 ms after the kill.)
+    assert held != 0.0 and after[held_from][0] <= killed_ns + WATCH.command_timeout * 1e9, \
         (held, after[held_from][0] - killed_ns)
     held_s = (after[z0][0] - after[held_from][0]) * 1e-9
     # From the read that first showed the last command to the one that first showed the
