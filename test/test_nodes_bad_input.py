@@ -157,10 +157,14 @@ def test_nodes_survive_every_bad_message_class(ros_env):
         assert lines, f'no {node} summary:\n{output}'
         return lines[-1]
 
+    # The controller's joint_states subscription takes every message; reference and
+    # disturbance_estimate it polls at its step, newest only, as the plant its command
+    # (below): there a valid sample may supersede every bad one before the step looks (a
+    # fresh-clone run at 222 Hz counted 0 for reference). Their rejection is tested
+    # in-process (test_fuzz_handlers); here only what the running graph must show.
     controller = summary('controller')
-    for topic in ('joint_states', 'reference', 'disturbance_estimate'):
-        m = re.search(rf"'{topic}': (\d+)", controller)
-        assert m and int(m.group(1)) > 0, controller
+    m = re.search(r"'joint_states': (\d+)", controller)
+    assert m and int(m.group(1)) > 0, controller
     m = re.search(r'rejected joint_states (\d+)', summary('estimator'))
     assert m and int(m.group(1)) > 0, summary('estimator')
     # The plant takes only the newest command at its tick (a polled, depth-1 reader): in the
