@@ -174,6 +174,10 @@ def test_nodes_survive_every_bad_message_class(ros_env):
     # must only be sane, and every torque it applied is checked through the stream above.
     m = re.search(r'rejected commands (\d+)', summary('plant'))
     assert m and 0 <= int(m.group(1)) <= sent, summary('plant')
-    # The throttled warnings name the topic and the problem.
-    for topic in ('joint_states', 'reference', 'disturbance_estimate'):
+    # The throttled warnings name the topic and the problem: for every topic that counted a
+    # rejection (joint_states always, the polled ones when a bad sample was the newest).
+    counted = [t for t in ('joint_states', 'reference', 'disturbance_estimate')
+               if re.search(rf"'{t}': [1-9]", controller)]
+    assert 'joint_states' in counted, controller
+    for topic in counted:
         assert re.search(rf'{topic}: message rejected: \w', output), topic
