@@ -9,6 +9,7 @@ with 0, as a stop of a running node does. :func:`fj_control.ros.runtime.spin_nod
 its own handlers once rclpy is initialised.
 """
 
+from collections.abc import Callable
 import importlib
 import os
 import signal
@@ -29,37 +30,19 @@ def _stopped_before_start(signum, frame):
     os._exit(0)
 
 
-def _run(executable: str) -> None:
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, _stopped_before_start)
-    importlib.import_module(MODULES[executable]).main()
+def _entry(executable: str) -> Callable[[], None]:
+    """Return the console entry point of ``executable``."""
+    def run() -> None:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, _stopped_before_start)
+        importlib.import_module(MODULES[executable]).main()
+    run.__doc__ = f'Run the ``{executable}`` executable.'
+    return run
 
 
-def plant() -> None:
-    """Run the ``plant`` executable."""
-    _run('plant')
-
-
-def estimator() -> None:
-    """Run the ``estimator`` executable."""
-    _run('estimator')
-
-
-def controller() -> None:
-    """Run the ``controller`` executable."""
-    _run('controller')
-
-
-def trajectory() -> None:
-    """Run the ``trajectory`` executable."""
-    _run('trajectory')
-
-
-def container() -> None:
-    """Run the ``container`` executable."""
-    _run('container')
-
-
-def command_watchdog() -> None:
-    """Run the ``command_watchdog`` executable."""
-    _run('command_watchdog')
+plant = _entry('plant')
+estimator = _entry('estimator')
+controller = _entry('controller')
+trajectory = _entry('trajectory')
+container = _entry('container')
+command_watchdog = _entry('command_watchdog')

@@ -127,15 +127,15 @@ class PlantNode(FjNode):
         self.saturated_commands = 0
         self.command_parser = CommandParser(
             self, command_topic, max_age=lambda: self.params.groups['shell'].command_timeout)
-        self._wall_start: float | None = None
-        self._wall_end: float | None = None
+        #: When the first period was simulated (monotonic s; the mode sets it).
+        self.wall_start: float | None = None
         self.done: Future | None = None
         self.timing, self.diagnostics = node_health(
             self, self.NODE_NAME, loop, self.dt, self._status,
-            running=lambda: self._wall_start is not None)
+            running=lambda: self.wall_start is not None)
         # The interval the sensors' derived velocity spans: a period in lockstep, the real
         # time since the last sample free-running.
-        self._sample_dt = self.dt
+        self.sample_dt = self.dt
         self.mode: Lockstep | FreeRunning = (Lockstep if self.lockstep else FreeRunning)(
             self, command_type, command_topic)
         self.get_logger().info(
@@ -165,7 +165,7 @@ class PlantNode(FjNode):
     def sample(self, ns: int) -> tuple[JointState, JointState]:
         """joint_states and disturbance_true of the current plant state, stamped ``ns``."""
         plant = self.plant
-        q, qd, th, thd = self.sensors.measure(plant.state, self._sample_dt)
+        q, qd, th, thd = self.sensors.measure(plant.state, self.sample_dt)
         js = JointState()
         set_stamp(js.header, ns)
         js.name = self.names
@@ -204,7 +204,7 @@ class PlantNode(FjNode):
         values.update(self.mode.status_values())
         values.update(counters('rejected_torque_command', self.command_parser.reasons))
         new = self.diagnostics.increase('rejected', self.bad_commands)
-        if self._wall_start is None:
+        if self.wall_start is None:
             return WARN, self.mode.NOT_STARTED, values
         if new:
             return WARN, f'{new} torque commands rejected', values
@@ -220,7 +220,7 @@ class PlantNode(FjNode):
 
     def report(self) -> str:
         """Summarise what the node did: periods, achieved rate, commands, problems."""
-        if self._wall_start is None:
+        if self.wall_start is None:
             return 'no period simulated'
         return self.mode.report()
 
@@ -290,7 +290,7 @@ class FreeRunning:
         stamp_ns = max(now_ns + self.stamp_offset_ns, self.stamp_ns + 1)
         last = self.last_tick_ns
         if last is None:
-            node._wall_start = now_ns * 1e-9
+            node.wall_start = now_ns * 1e-9
             self.last_tick_ns, self.stamp_ns = now_ns, stamp_ns
             self._publish()
             return
@@ -321,7 +321,7 @@ class FreeRunning:
             self.zero_torque_periods += 1
         self.ticks += 1
         self.last_tick_ns, self.stamp_ns = now_ns, stamp_ns
-        node._sample_dt = elapsed * 1e-9
+        node.sample_dt = elapsed * 1e-9
         self._publish()
 
     def _timeout_ns(self) -> int:
@@ -372,7 +372,7 @@ class FreeRunning:
     def report(self) -> str:
         """Return the end-of-run summary."""
         node = self.node
-        wall = (node._wall_end or monotonic_ns() * 1e-9) - node._wall_start
+        wall = monotonic_ns() * 1e-9 - node.wall_start
         tick_rate = self.ticks / wall if wall > 0 else 0.0
         return (
             f'free-running: {node.plant.time:.3f} s simulated in {wall:.3f} s, '
@@ -416,6 +416,7 @@ class Lockstep:
         self.first_sent = self.sent_at = self.reported_at = 0.0
         self.waiting_log = time.monotonic()
         self.js_msg = self.clock_msg = None
+        self.wall_end: float | None = None  # when end_time was reached
         self.republished = 0
         self.duplicates = 0
         self.unexpected_commands = 0
@@ -480,7 +481,7 @@ class Lockstep:
             if now - self.matched_at < HANDSHAKE_S:
                 return
             self.started = True
-            node._wall_start = now
+            node.wall_start = now
             node.get_logger().info('lockstep: peers matched, starting at step 0')
             self.publish_step()
             return
@@ -520,7 +521,7 @@ class Lockstep:
         self.last = value
         self.dups = self.count - 1
         if self.end_step is not None and self.k >= self.end_step:
-            node._wall_end = time.monotonic()
+            self.wall_end = time.monotonic()
             node.get_logger().info(f'lockstep: end_time reached after step {self.k}')
             node.done.set_result(True)
             return
@@ -538,7 +539,7 @@ class Lockstep:
     def report(self) -> str:
         """Return the end-of-run summary."""
         node = self.node
-        wall = (node._wall_end or time.monotonic()) - node._wall_start
+        wall = (self.wall_end or time.monotonic()) - node.wall_start
         rate = node.steps / wall if wall > 0 else 0.0
         return (
             f'lockstep: {node.steps} steps in {wall:.3f} s wall ({rate:.1f} steps/s); '
