@@ -9,9 +9,12 @@ The closed loop offline (fj_control.sim.offline): the key requirements, 10 s run
 - started consistently with the reference, the default has no start-up torque spike, while the
   paper's x_f(0) = 0 style start of the differentiators ('zero') has one; started from rest,
   the law's error starts at 0 and the start-up torque is what the blended reference needs,
-  not the kilonewton-metres the same start asks for without the blend.
+  not the kilonewton-metres the same start asks for without the blend;
+- a 50 ms stall of the controller in the start transient (the wall-clock physics going on
+  with the torque held) is re-entered: the error is inside rho_inf again by T1 after it.
 """
 
+import dataclasses
 from functools import cache
 from pathlib import Path
 
@@ -21,6 +24,8 @@ import pytest
 from fj_control.config.schema import closed_loop
 from fj_control.core.metrics import run_metrics
 from fj_control.core.performance import Eftpf
+from fj_control.sim.offline import ClosedLoop
+from fj_control.sim.timing import TimingModel, TimingParams
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 DEFAULT = str(CONFIG / 'default.yaml')
@@ -150,7 +155,9 @@ JITTER = ('plant.timing.jitter_median:=0.0005', 'plant.timing.jitter_p99:=0.003'
 
 def test_the_bound_widens_under_saturation_and_returns_to_rho():
     """A stall saturates the command: rho_w widens, is rho again T_r later, bound held."""
-    loop = closed_loop([DEFAULT], list(JITTER))
+    # The widening alone: the saturation here follows the row's 30 ms stalls, and the
+    # default's saturation_restart would restart the law 20 ms into it instead.
+    loop = closed_loop([DEFAULT], [*JITTER, 'controller.saturation_restart:=0.0'])
     run = loop.run(6.0)
     s = run.signals
     t, rho, wide = s['time'], s['bound'], s['widened_bound']
@@ -169,3 +176,49 @@ def test_the_bound_widens_under_saturation_and_returns_to_rho():
     # Growth while saturated plus the return: well within a second here.
     assert longest <= p.widening_return_time + 0.5
     assert run_metrics(run)['bound_held'] is True
+
+
+def _one_stall(start: float, duration: float, delay: float = 0.002):
+    """
+    Return a schedule: a fixed command delay and one controller stall [start, start + duration).
+
+    As in :class:`fj_control.sim.timing.TimingModel`: no sample in the stall is answered, the
+    physics goes on with the torque held, and the first sample after it is answered again.
+    """
+    def schedule(n, period_ns):
+        s = TimingModel(TimingParams(delay=delay)).schedule(n, period_ns)
+        first = int(round(start * 1e9)) // period_ns
+        end = int(round((start + duration) * 1e9)) // period_ns
+        answered, apply_ns = s.answered.copy(), s.apply_ns.copy()
+        answered[first:end] = False
+        apply_ns[first:end] = -1
+        return dataclasses.replace(s, answered=answered, apply_ns=apply_ns,
+                                   stalls_ns=np.array([[first * period_ns, end * period_ns]]))
+    return schedule
+
+
+#: Stall starts in the start transient where, without saturation_restart, the default locks
+#: into a saturated oscillation it never leaves (|e| about 0.9 rad, the command at +-100 N m
+#: 99 % of the time; 9 of 45 starts from 0.30 s to 0.74 s in 10 ms steps do, checked).
+STALLS_INTO_OSCILLATION = (0.31, 0.42, 0.44, 0.49)
+
+
+@pytest.mark.parametrize('start', STALLS_INTO_OSCILLATION)
+def test_a_stall_in_the_start_transient_is_re_entered(start):
+    duration = 0.05
+    groups = closed_loop([DEFAULT]).groups
+    loop = ClosedLoop(groups, schedule=_one_stall(start, duration))
+    run = loop.run(2.0)
+    s = run.signals
+    t, tau = s['time'], s['torque_command']
+    e = np.abs(s['link_angle'] - s['reference'])  # the user's error, to y_d itself
+    ctl = loop.controller
+    limit, rho_inf = ctl.params.torque_limit, ctl.performance_params.final_bound
+    # The stall's kick saturated the command for longer than saturation_restart: the law
+    # restarted from the measured state (and only for that reason) ...
+    assert ctl.saturation_restarts >= 1 and ctl.restarts == ctl.saturation_restarts
+    # ... and T1 after the stall (the restart comes within 0.1 s of its end, rho then takes
+    # T1 = 0.5 s to close) the error is inside rho_inf and the command off the limit.
+    late = t >= start + duration + 0.6
+    assert e[late].max() < rho_inf, e[late].max()
+    assert np.abs(tau[late]).max() < 0.5 * limit

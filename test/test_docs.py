@@ -290,11 +290,17 @@ def _documented_limits() -> dict[str, int]:
 
 
 def _holds_after_t1(files, limit: float, duration: float) -> bool:
-    run = closed_loop(files, [f'controller.torque_limit:={limit!r}']).run(duration)
+    loop = closed_loop(files, [f'controller.torque_limit:={limit!r}'])
+    run = loop.run(duration)
     s = run.signals
     late = s['time'] >= run.settling_time
     finite = np.all(np.isfinite(s['error'])) and np.all(np.isfinite(s['torque_command']))
-    return bool(finite and np.all(np.abs(s['error'][late]) < s['bound'][late]))
+    # The user's error q - y_d against rho_inf: a restart begins rho again at rho(0) and the
+    # law's reference again at the joint, and a run that restarts its way through a loss
+    # does not hold the prescribed bound.
+    final = loop.groups['controller']['performance'].final_bound
+    user_error = s['link_angle'][late] - s['reference'][late]
+    return bool(finite and np.all(np.abs(user_error) < final))
 
 
 def test_smallest_torque_limits_are_the_documented_ones():

@@ -6,7 +6,9 @@ The free-running graph at 1 kHz holds the prescribed bound after T1.
 records the controller's ``tracking_error`` and
 ``performance_bound``; once the bound has reached rho_inf (T1 after the controller's first
 step) every error must lie inside the bound in force (rho_inf, or the widened bound while
-the torque saturates: the saturation-aware bound). The rates the nodes achieved (their own
+the torque saturates: the saturation-aware bound); a stall of the machine may restart rho
+(a fault that clears by itself, the law's re-entry after the stall), and then the longest
+stretch at rho_inf is judged. The rates the nodes achieved (their own
 end-of-run reports) are printed and only loosely checked: two cores run four 1 kHz Python
 nodes and the test.
 
@@ -110,21 +112,30 @@ def test_free_running_graph_holds_the_bound_after_t1(ros_env, tmp_path, composed
     assert all(math.isfinite(v) for _, v in errors + bounds)
     assert all(v >= perf.final_bound for _, v in bounds)
     # T1 passed when the bound reached rho_inf; errors received from then on (plus a margin
-    # for the two topics' transport) must be inside it.
-    # (After a stall the fault clears by itself and rho restarts from rho(0): judge the last
-    # stretch at rho_inf.)
-    wide = [i for i, (_, v) in enumerate(bounds) if v != perf.final_bound]
-    start = wide[-1] + 1 if wide else 0
-    reached = bounds[start][0] if start < len(bounds) else None
-    assert reached is not None, 'the bound never reached rho_inf'
+    # for the two topics' transport) must be inside it. A stall of the machine can end a
+    # stretch at rho_inf: a fault that clears by itself, or the law's re-entry after the
+    # stall (saturation_restart) restarts rho from rho(0). Judge the longest stretch at
+    # rho_inf, and of a stretch that a restart ended not its last MARGIN_S (the stall).
+    stretches, first = [], None
+    for i, (_, v) in enumerate(bounds + [(math.inf, math.nan)]):
+        if v == perf.final_bound and first is None:
+            first = i
+        elif v != perf.final_bound and first is not None:
+            stretches.append((first, i))
+            first = None
+    assert stretches, 'the bound never reached rho_inf'
+    start, end = max(stretches, key=lambda s: s[1] - s[0])
+    reached = bounds[start][0]
+    left = bounds[end][0] - MARGIN_S if end < len(bounds) else math.inf
     # Each against the bound in force: the widened one while the torque saturates.
-    after = against_bound_in_force([(t, v) for t, v in errors if t > reached + MARGIN_S],
+    after = against_bound_in_force([(t, v) for t, v in errors
+                                    if reached + MARGIN_S < t < left],
                                    data['widened_bound'], perf.final_bound)
     # How long the bound stayed at rho_inf, from the steps received (not from this reader's
     # receive times, which a dump starved below the graph compresses into its catch-up at
     # the end): the controller steps once per joint state, and the plant publishes at most
     # one per half period, so n steps span at least n half periods.
-    steps_at_inf = len(bounds) - start
+    steps_at_inf = end - start
     controlled = steps_at_inf * 0.5 / RATE_HZ
     worst = max(e for e, _ in after)
     print(f'bound at rho_inf for at least {controlled:.2f} s ({steps_at_inf} steps '

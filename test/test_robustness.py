@@ -55,7 +55,9 @@ def test_row(row):
         assert r.bound_held, (row.name, trajectory)
         # Held means |e| < rho_inf after T1 at every sample.
         assert r.max_error_after_t1 < 0.02
-        assert r.restarts == 0
+        # The only restarts of a held cell are re-entries after a lasting saturation (a
+        # stall's kick, chatter at the limit): never a bound exit.
+        assert r.restarts == r.saturation_restarts
 
 
 def test_known_losses_are_still_losses_without_divergence():

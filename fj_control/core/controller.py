@@ -65,6 +65,17 @@ class ControllerParams:
                             'differentiators from t = 0 again, the error inside rho(0) again) '
                             'or clamp (go on with e/rho clamped: the paper literally)',
                             choices=('restart', 'clamp'))
+    saturation_restart: float = param(0.02, 'with bound_exit restart: after a stall (a '
+                                      'sample interval > stall_gap), this long of '
+                                      'uninterrupted torque saturation restarts the law from '
+                                      'the measured state as a bound exit does, s; 0: never',
+                                      low=0.0)
+    stall_gap: float = param(0.01, 'a sample interval longer than this is a stall (the joint '
+                             'ran open-loop on the held torque): it arms saturation_restart, '
+                             's', low=0.0, open_low=True)
+    stall_recovery_time: float = param(1.0, 'saturation_restart stays armed after a stall '
+                                       'until the command has been off the limit this long, '
+                                       's', low=0.0, open_low=True)
     coupling: str = param('normalised', 'the eps1-eps2 coupling term of Eq.(33): paper (eps1 '
                           'Gamma, from V1 = eps1^2/2: a link stiffness ~ 1/rho^2) or '
                           'normalised (kappa rho^2 Gamma eps1, from V1 = kappa rho^2 eps1^2/2: '
@@ -157,7 +168,10 @@ class PrescribedPerformanceController:
     ``bound`` (the prescribed rho(t)), ``widened_bound`` (rho_w >= rho, the bound the law
     used), ``transformed_error``, ``virtual_controls`` and their rates, ``saturated``,
     ``outside_bound`` (|e| >= rho_w) and ``outside_prescribed`` (|e| >= rho); the counters
-    ``bound_violations``, ``restarts``, ``saturations`` and ``reference_jumps``.
+    ``bound_violations``, ``restarts``, ``saturations``, ``saturation_restarts`` (restarts after
+    ``saturation_restart`` s of uninterrupted saturation following a stall, also counted in
+    ``restarts``) and
+    ``reference_jumps``.
     ``fault_reaction`` is the object (:mod:`fj_control.core.hold`) whose ``engage`` and
     ``torque`` give the torque while the node has a fault latched; ``hold`` is the hold
     reaction whichever is configured. ``fault`` is non-empty (the reason) once
@@ -200,6 +214,10 @@ class PrescribedPerformanceController:
         self.bound_violations = 0
         self.restarts = 0
         self.saturations = 0
+        self.saturation_restarts = 0
+        self._saturated_time = 0.0
+        self._after_stall = False
+        self._off_limit_time = 0.0
         self.reference_jumps = 0
         self.error = self.bound = self.widened_bound = self.transformed_error = 0.0
         self.reference_error = 0.0
@@ -262,6 +280,7 @@ class PrescribedPerformanceController:
         if self.widening is not None:
             self.widening.reset()
         self._overshoot = 0.0
+        self._saturated_time = 0.0
 
     def _check_jump(self, t: float, reference: Reference) -> None:
         """Start a new blend from the blended reference if y_d jumped since the last step."""
@@ -309,6 +328,16 @@ class PrescribedPerformanceController:
         x1, x2, x3, x4 = measurement
         p = self.params
         self._now = t
+        # The re-entry rule's arming (docs/hardware.md, "Re-entry after a stall"), on the
+        # previous step's saturation.
+        if dt > p.stall_gap:
+            self._after_stall = True
+            self._off_limit_time = 0.0
+        elif self._after_stall:
+            self._off_limit_time = 0.0 if self.saturated else self._off_limit_time + dt
+            if self._off_limit_time > p.stall_recovery_time:
+                self._after_stall = False
+                self._off_limit_time = 0.0
         if self.fault:
             self.saturated = False
             return self._limit(self.fault_reaction.torque(measurement))
@@ -431,13 +460,26 @@ class PrescribedPerformanceController:
         # Eq.(43)
         tau = (-km * (x1 - x3) + p.motor_feedforward * jm * lam3_dot + motor_disturbance
                - p.k4 * eps4 - p.torque_coupling * eps3)
+        limited = self._limit(tau)
         if self.outside_bound:
             self._exit_bound()
         elif not math.isfinite(tau) and p.bound_exit == 'restart':
             # Only non-finite inputs make a non-finite torque, and they may have left the
             # differentiators non-finite: start them afresh from the next finite sample.
             self._restart()
-        return self._limit(tau)
+        elif (self.saturated and self._after_stall and p.saturation_restart > 0.0
+              and p.bound_exit == 'restart'):
+            # After a stall the joint is off the virtual controls by what it did open-loop,
+            # and a re-entry that stays at the limit is the start of a saturated oscillation
+            # the law does not leave by itself (the widened bound does not stop it): restart
+            # from where the joint is, as after a bound exit.
+            self._saturated_time += dt
+            if self._saturated_time > p.saturation_restart:
+                self.saturation_restarts += 1
+                self._restart()
+        else:
+            self._saturated_time = 0.0
+        return limited
 
     def _pd(self, e: float, e_dot: float, e_motor: float, e_motor_dot: float) -> float:
         p = self.params

@@ -306,6 +306,7 @@ class ControllerNode(ManagedNode):
                         'resets': self.resets, 'steps': self.steps,
                         'bound_violations': ctl.bound_violations,
                         'bound_restarts': ctl.restarts,
+                        'saturation_restarts': ctl.saturation_restarts,
                         'saturations': ctl.saturations, 'unsafe_torques': self.unsafe,
                         'limited_torques': self.limited,
                         'repeated_stamps': self.repeated, 'old_stamps': self.ignored}
@@ -339,7 +340,9 @@ class ControllerNode(ManagedNode):
         return (
             f'{self.steps} steps ({rate:.1f} Hz); bound violations '
             f'{self.controller.bound_violations}, saturations {self.controller.saturations}, '
-            f'repeated stamps {self.repeated}, old stamps {self.ignored}, rejected '
+            f'restarts {self.controller.restarts} (after a stall '
+            f'{self.controller.saturation_restarts}), repeated stamps {self.repeated}, '
+            f'old stamps {self.ignored}, rejected '
             f'{rejected or "none"}, unsafe torques {self.unsafe}, faults {self.faults}, '
             f'resets {self.resets}')
 

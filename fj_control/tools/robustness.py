@@ -7,11 +7,13 @@ plant parameters, disturbances, references) and runs the offline closed loop
 y_d = sin 2t and on the 0.5 rad step, or on the row's own reference. Per run it reports
 
 - **bound held**: |e| < rho(t) at every sample, e the law's error (to the blended reference,
-  which is y_d itself from T1 on) and rho the prescribed bound;
+  which is y_d itself from T1 on) and rho the prescribed bound (after a restart rho begins
+  again at rho(0): the restarts column says how often that happened);
 - **widened**: the peak of the widened bound rho_w where it exceeded rho (the saturation
   auxiliary system, :mod:`fj_control.core.saturation`), and when the error was back inside
   rho for good (the first sample after the last one outside);
-- max |e| after T1, peak |tau|, RMS tau after T1, the controller's restarts, and **diverged**
+- max |e| after T1, peak |tau|, RMS tau after T1, the controller's restarts (of which
+  ``saturation_restarts`` after a lasting saturation), and **diverged**
   (a non-finite value or |e| > pi, :func:`fj_control.core.metrics.compute_metrics`).
 
 :func:`torque_need` is what the reference physically needs: the inverse dynamics of the
@@ -116,6 +118,7 @@ class RunResult:
     rms_torque_after_t1: float | None
     restarts: int
     diverged: bool
+    saturation_restarts: int = 0
     metrics: dict = field(default_factory=dict, repr=False)
 
 
@@ -155,7 +158,8 @@ def run_cell(row: Row, trajectory: str, duration: float = DURATION,
         peak_torque=m['max_abs_torque'],
         rms_torque_after_t1=(float(np.sqrt(np.mean(tau[after] ** 2))) if after.any()
                              else None),
-        restarts=loop.controller.restarts, diverged=m['diverged'], metrics=m)
+        restarts=loop.controller.restarts, diverged=m['diverged'],
+        saturation_restarts=loop.controller.saturation_restarts, metrics=m)
 
 
 def run_matrix(rows: Iterable[Row] = ROWS, duration: float = DURATION) -> list[RunResult]:
