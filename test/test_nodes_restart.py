@@ -117,6 +117,8 @@ class Watch:
     def __init__(self, ros: Ros):
         self.lock = threading.Lock()
         self.torques: list[tuple[float, float]] = []
+        #: torque_command_stamped: (time, stamp ns, motor effort)
+        self.stamped: list[tuple[float, int, float]] = []
         #: (time, stamp ns, motor effort, link position)
         self.joints: list[tuple[float, int, float, float]] = []
         self.errors: list[tuple[float, float]] = []
@@ -130,6 +132,7 @@ class Watch:
         node.create_subscription(Float64, 'performance_bound', self._add(self.bounds), deep)
         node.create_subscription(Float64, 'widened_bound', self._add(self.widened), deep)
         node.create_subscription(JointState, 'joint_states', self._joint, deep)
+        node.create_subscription(JointState, 'torque_command_stamped', self._stamped, deep)
         node.create_subscription(DiagnosticArray, '/diagnostics', self._diagnostics, deep)
 
     def _add(self, into):
@@ -143,6 +146,11 @@ class Watch:
         q = msg.position[msg.name.index(LINK)]
         with self.lock:
             self.joints.append((time.monotonic(), stamp_ns(msg.header.stamp), effort, q))
+
+    def _stamped(self, msg):
+        effort = msg.effort[msg.name.index(MOTOR)]
+        with self.lock:
+            self.stamped.append((time.monotonic(), stamp_ns(msg.header.stamp), effort))
 
     def _diagnostics(self, msg):
         now = time.monotonic()
@@ -430,8 +438,14 @@ def test_a_lost_input_latches_a_fault_with_zero_torque(run, name):
             print(f'{name}: controller stalled: {reason}')
     # Only zero torque from input_timeout after the kill until the reset: and it keeps
     # coming (each joint state and every watchdog tick), the plant's second line aside.
-    zero = watch.get('torques', kill + INPUT_TIMEOUT + SLACK_S, reset)
-    assert all(v == 0.0 for _, v in zero), sorted({v for _, v in zero})
+    # Judged by the stamped command's stamps (a watchdog tick is stamped with the clock
+    # then, a step with the joint state it answers), not by when this process received
+    # it: beside a CPU hog a command published before the fault arrived here after it.
+    kill_wall = phase['kill_wall']
+    since_ns = int((kill_wall + INPUT_TIMEOUT + SLACK_S) * 1e9)
+    until_ns = int((kill_wall + reset - kill) * 1e9)
+    zero = [e for _, stamp, e in watch.stamped if since_ns <= stamp < until_ns]
+    assert all(v == 0.0 for v in zero), sorted(set(zero))
     assert len(zero) > (reset - kill - INPUT_TIMEOUT - SLACK_S) * 50
 
 

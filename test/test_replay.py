@@ -117,7 +117,7 @@ def test_play_republishes_stored_bytes_at_recorded_timing(sim_bag, ros, ros_env)
             [*_command('fj-replay', 'fj_control.tools.cli.replay'), str(sim_bag),
              '--rate', str(RATE),
              '--topics', *PLAYED, '--clock', '50', '--wait-for-subscribers', '30',
-             '--delay', '0.5'],
+             '--delay', '0.5', '--realtime'],
             capture_output=True, text=True, env=_env(ros_env), timeout=120, check=False)
         assert done.returncode == 0, done.stderr
         listener.wait_for({name: len(stored[name]) for name in PLAYED}, 10.0)
@@ -129,7 +129,8 @@ def test_play_republishes_stored_bytes_at_recorded_timing(sim_bag, ros, ros_env)
         assert len(got) == len(stored[name]) == 1001, name
         assert [data for _, data in got] == [data for _, data in stored[name]], name
         # Sent at (log time - first log time) / rate after the first, within 50 ms (a loaded
-        # 2-core machine); the whole run within 10 %.
+        # 2-core machine: --realtime, or the real-time graph tests on the other worker
+        # delayed an ordinary player by 52.5 ms once); the whole run within 10 %.
         sent0, log0 = got[0][0], stored[name][0][0]
         offsets = [abs((sent - sent0) - (log - log0) / RATE) * 1e-9
                    for (sent, _), (log, _) in zip(got, stored[name])]

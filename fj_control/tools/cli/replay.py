@@ -55,7 +55,7 @@ from fj_control import __version__
 from fj_control.bag import BagError, BagWriter, open_bag
 from fj_control.config.graph import check_params
 from fj_control.config.joint_states import FieldCheck, pick_joints
-from fj_control.config.schema import load_node, make_component, to_ros_parameters
+from fj_control.config.schema import load_node, make_component, RealtimeParams, to_ros_parameters
 from fj_control.config.topics import FLOAT64, float64, JOINT_STATE, joint_state
 from fj_control.core.params import ParamsError
 from fj_control.core.sampling import period_ns, Sampler
@@ -544,6 +544,11 @@ def play(args: argparse.Namespace) -> int:
         player = None
         try:
             player = Player(bag, topics, clock_hz=args.clock or 0.0)
+            if args.realtime is not None:
+                # After the node exists: its DDS threads get the policy too.
+                from fj_control.ros.realtime import start as start_realtime
+                start_realtime(RealtimeParams(policy='fifo', priority=args.realtime,
+                                              lock_memory=True), player.get_logger())
 
             def stopped() -> bool:
                 return bool(stop['reason'])
@@ -581,6 +586,10 @@ def play(args: argparse.Namespace) -> int:
 
 # -- command line -----------------------------------------------------------------------------
 
+#: --realtime's default priority: below the graph's nodes (fj-run --realtime: 50), as the
+#: recorder's 40.
+REALTIME_PRIORITY = 40
+
 def _positive(text: str) -> float:
     value = float(text)
     if not value > 0 or not math.isfinite(value):
@@ -617,6 +626,12 @@ def parser() -> argparse.ArgumentParser:
                             const=5.0, metavar='TIMEOUT',
                             help='wait (up to TIMEOUT s, default 5) until every topic has '
                             'a subscriber before playing')
+    play_group.add_argument('--realtime', type=int, nargs='?', const=REALTIME_PRIORITY,
+                            metavar='PRIORITY',
+                            help='play at SCHED_FIFO (priority PRIORITY, default '
+                            f"{REALTIME_PRIORITY}, below the graph's 50) with locked "
+                            'memory, so that a real-time graph on the same machine does not '
+                            'delay the messages (a refusal is a warning; it plays on)')
     play_group.add_argument('--quiet', action='store_true', help='no summary line')
     rerun_group = p.add_argument_group('re-run (offline, no ROS)')
     rerun_group.add_argument('--rerun-estimator', action='append', default=[], type=Path,
