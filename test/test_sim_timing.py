@@ -247,19 +247,9 @@ def test_timing_from_a_bag_reproduces_its_delays(tmp_path):
     no_command = 200  # a step that failed: its row has no latency
     latency[no_command] = np.nan
     k = np.flatnonzero(answered)
-    stamp = t0 + k * 1e-3
-    input_age = rng.uniform(50e-6, 100e-6, k.size)
-    rows = np.column_stack([stamp + input_age, np.full(k.size, 1e-3), input_age, latency[k]])
-    bag = tmp_path / 'free'
-    with BagWriter(bag) as writer:
-        writer.add_topic('/controller/loop_timing', FLOAT64_ARRAY)
-        for i, batch in enumerate(np.array_split(rows, 5)):
-            msg = {'layout': {'dim': [
-                {'label': 'sample', 'size': len(batch), 'stride': batch.size},
-                {'label': ','.join(TIMING_COLUMNS['controller']), 'size': 4, 'stride': 4}],
-                'data_offset': 0}, 'data': batch.ravel().tolist()}
-            writer.write_message('/controller/loop_timing', msg, int((t0 + 0.1 * i) * 1e9))
+    bag, _ = _timing_bag(tmp_path / 'free', t0, k, latency[k], rng)
     recorded = simulate.read_recorded_timing(bag, MS)
+    assert recorded.filled == 0  # the gaps are the controller's (its rows' periods span them)
     assert recorded.duration == pytest.approx(k[-1] * 1e-3, abs=1e-6)
     loop = ClosedLoop(_groups(), schedule=recorded.schedule())
     calls = _spy(loop)
@@ -281,6 +271,59 @@ def test_timing_from_a_bag_reproduces_its_delays(tmp_path):
                           str(out)]) == 0
     import json
     assert json.loads(out.read_text())['samples'] == len(got)
+
+
+def _timing_bag(path, t0, k, latency, rng, batches=5, drop=()):
+    """
+    Write the controller's loop timing of answered samples ``k`` (1 ms grid from ``t0``).
+
+    Each row's period is the time since the controller's previous step, as the node
+    records it; batch numbers in ``drop`` are not written (a recorder that lost them).
+    Return the bag and the rows of each batch.
+    """
+    stamp = t0 + k * 1e-3
+    input_age = rng.uniform(50e-6, 100e-6, k.size)
+    step = stamp + input_age
+    period = np.diff(step, prepend=step[0] - 1e-3)
+    rows = np.column_stack([step, period, input_age, latency])
+    split = np.array_split(rows, batches)
+    with BagWriter(path) as writer:
+        writer.add_topic('/controller/loop_timing', FLOAT64_ARRAY)
+        for i, batch in enumerate(split):
+            if i in drop:
+                continue
+            msg = {'layout': {'dim': [
+                {'label': 'sample', 'size': len(batch), 'stride': batch.size},
+                {'label': ','.join(TIMING_COLUMNS['controller']), 'size': 4, 'stride': 4}],
+                'data_offset': 0}, 'data': batch.ravel().tolist()}
+            writer.write_message('/controller/loop_timing', msg, int((t0 + 0.1 * i) * 1e9))
+    return path, split
+
+
+def test_timing_from_a_bag_fills_the_rows_the_recorder_lost(tmp_path):
+    """A lost batch is not a 100 ms stall: its samples are answered, at the median delay."""
+    rng = np.random.default_rng(4)
+    t0 = 1_765_000_000.0
+    answered = np.ones(500, bool)
+    answered[[30, 31, 250, 251, 252]] = False  # the controller's own gaps: kept
+    k = np.flatnonzero(answered)
+    latency = rng.uniform(0.5e-3, 0.9e-3, k.size)
+    bag, split = _timing_bag(tmp_path / 'lossy', t0, k, latency, rng, drop=(2,))
+    recorded = simulate.read_recorded_timing(bag, MS)
+    before, after = split[1][-1], split[3][0]  # the rows around the lost batch
+    missing = int(round((after[0] - after[2] - (before[0] - before[2])) * 1e3)) - 1
+    assert recorded.filled_gaps == 1 and recorded.filled == missing
+    assert missing >= len(split[2])  # every answered sample of the batch, and its gaps
+    sched = recorded.schedule()(len(answered), MS)
+    lost_span = np.zeros(len(answered), bool)
+    lost_span[k[len(split[0]) + len(split[1]) - 1] + 1:k[len(split[0]) + len(split[1])
+                                                       + len(split[2])]] = True
+    # Outside the lost batch, the answered samples are the recording's; inside, all are.
+    assert np.array_equal(sched.answered[~lost_span], answered[~lost_span])
+    assert sched.answered[lost_span].all()
+    median = np.median(np.rint(np.concatenate([split[i][:, 3] for i in (0, 1, 3, 4)])
+                               * 1e9))
+    assert np.all(np.abs(sched.delay_ns[lost_span] - median) <= 1)
 
 
 def test_recorded_schedule_keeps_a_late_stamp_in_its_place():

@@ -68,6 +68,10 @@ class RecordedTiming:
     stamps_ns: np.ndarray
     delays_ns: np.ndarray
     period_ns: int
+    #: Samples filled in where the recording lost loop-timing rows (see
+    #: :func:`read_recorded_timing`), and the rows' gaps that were filled.
+    filled: int = 0
+    filled_gaps: int = 0
 
     @property
     def duration(self) -> float:
@@ -90,6 +94,13 @@ def read_recorded_timing(path: Path, period_ns: int) -> RecordedTiming:
     its stamp is ``time - input_age`` (system clock) and ``latency`` the time from that
     stamp to the torque command's publication; a row whose latency is NaN answered without a
     command.
+
+    A recorder that cannot keep up loses whole batches of rows, and a gap in the rows is
+    then not a stall of the controller: a row's ``period`` is the time since the
+    controller's own previous step, so a gap between two rows longer than the later row's
+    period (by more than half a period) had steps in it that were not recorded. Its samples
+    are filled in as answered with the median delay (``filled``, ``filled_gaps``); a
+    recorded stall (a row whose period spans the gap) stays a stall.
 
     Raises
     ------
@@ -119,6 +130,8 @@ def read_recorded_timing(path: Path, period_ns: int) -> RecordedTiming:
     stamps_ns = np.rint(stamp[keep] * 1e9).astype(np.int64)
     lat = latency[keep]
     delays_ns = np.where(np.isfinite(lat), np.rint(np.nan_to_num(lat) * 1e9), -1)
+    step_time = timing.column('time')[keep]
+    own = timing.column('period')[keep] if 'period' in timing.columns else None
     order = np.argsort(stamps_ns, kind='stable')
     stamps_ns, delays_ns = stamps_ns[order], delays_ns[order].astype(np.int64)
     if stamps_ns.size < 2:
@@ -127,7 +140,26 @@ def read_recorded_timing(path: Path, period_ns: int) -> RecordedTiming:
     if not 0.9 * period_ns <= step <= 1.1 * period_ns:
         raise ValueError(f'{path}: answered samples {step * 1e-6:.4g} ms apart at the median, '
                          f'the run has a period of {period_ns * 1e-6:.4g} ms (rate_hz?)')
-    return RecordedTiming(stamps_ns, delays_ns, period_ns)
+    filled = gaps = 0
+    if own is not None:
+        step_time, own = step_time[order], own[order]
+        with np.errstate(invalid='ignore'):
+            unrecorded = np.flatnonzero(np.diff(step_time) - own[1:] > 0.5 * period_ns * 1e-9)
+        if unrecorded.size:
+            median = int(np.median(delays_ns[delays_ns >= 0])) if (delays_ns >= 0).any() else -1
+            add_stamps, add_delays = [], []
+            for i in unrecorded:
+                grid = np.arange(stamps_ns[i] + period_ns, stamps_ns[i + 1] - period_ns // 2,
+                                 period_ns, dtype=np.int64)
+                add_stamps.append(grid)
+                add_delays.append(np.full(grid.size, median, dtype=np.int64))
+                filled += grid.size
+            gaps = int(unrecorded.size)
+            stamps_ns = np.concatenate([stamps_ns, *add_stamps])
+            delays_ns = np.concatenate([delays_ns, *add_delays])
+            order = np.argsort(stamps_ns, kind='stable')
+            stamps_ns, delays_ns = stamps_ns[order], delays_ns[order]
+    return RecordedTiming(stamps_ns, delays_ns, period_ns, filled, gaps)
 
 
 def _write_bare_mcap(target: Path, run_with_writer) -> None:
@@ -162,6 +194,11 @@ def main(argv: list[str] | None = None) -> int:
         except (BagError, OSError, ValueError) as exc:
             print(f'fj-simulate: --timing-from: {exc}', file=sys.stderr)
             return 2
+        if recorded.filled and not args.quiet:
+            print(f'fj-simulate: --timing-from: {recorded.filled} samples in '
+                  f'{recorded.filled_gaps} gaps of the loop timing were not recorded (the '
+                  'recorder lost them, the controller stepped): taken as answered with the '
+                  'median delay', file=sys.stderr)
         extra_ns = int(round(groups['plant']['timing'].delay * 1e9))
         loop = ClosedLoop(groups, schedule=recorded.schedule(extra_ns))
         if duration_given is None:
