@@ -182,8 +182,10 @@ def _one_stall(start: float, duration: float, delay: float = 0.002):
     """
     Return a schedule: a fixed command delay and one controller stall [start, start + duration).
 
-    As in :class:`fj_control.sim.timing.TimingModel`: no sample in the stall is answered, the
-    physics goes on with the torque held, and the first sample after it is answered again.
+    No sample in the stall is answered and the physics goes on with the torque held; the
+    first sample after it is answered again (:class:`fj_control.sim.timing.TimingModel`'s
+    Poisson stalls answer the stall's newest sample at its end instead: one stall cannot be
+    placed with it).
     """
     def schedule(n, period_ns):
         s = TimingModel(TimingParams(delay=delay)).schedule(n, period_ns)

@@ -55,8 +55,8 @@ def test_row(row):
         assert r.bound_held, (row.name, trajectory)
         # Held means |e| < rho_inf after T1 at every sample.
         assert r.max_error_after_t1 < 0.02
-        # The only restarts of a held cell are re-entries after a lasting saturation (a
-        # stall's kick, chatter at the limit): never a bound exit.
+        # The only restarts of a held cell are re-entries after a stall that left the command
+        # at the limit (saturation_restart): never a bound exit.
         assert r.restarts == r.saturation_restarts
 
 

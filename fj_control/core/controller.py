@@ -170,8 +170,7 @@ class PrescribedPerformanceController:
     ``outside_bound`` (|e| >= rho_w) and ``outside_prescribed`` (|e| >= rho); the counters
     ``bound_violations``, ``restarts``, ``saturations``, ``saturation_restarts`` (restarts after
     ``saturation_restart`` s of uninterrupted saturation following a stall, also counted in
-    ``restarts``) and
-    ``reference_jumps``.
+    ``restarts``) and ``reference_jumps``.
     ``fault_reaction`` is the object (:mod:`fj_control.core.hold`) whose ``engage`` and
     ``torque`` give the torque while the node has a fault latched; ``hold`` is the hold
     reaction whichever is configured. ``fault`` is non-empty (the reason) once

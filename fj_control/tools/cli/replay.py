@@ -53,7 +53,7 @@ from typing import Any
 
 from fj_control import __version__
 from fj_control.bag import BagError, BagWriter, open_bag
-from fj_control.config.graph import check_params
+from fj_control.config.graph import check_params, RECORDER_PRIORITY
 from fj_control.config.joint_states import FieldCheck, pick_joints
 from fj_control.config.schema import load_node, make_component, RealtimeParams, to_ros_parameters
 from fj_control.config.topics import FLOAT64, float64, JOINT_STATE, joint_state
@@ -586,10 +586,6 @@ def play(args: argparse.Namespace) -> int:
 
 # -- command line -----------------------------------------------------------------------------
 
-#: --realtime's default priority: below the graph's nodes (fj-run --realtime: 50), as the
-#: recorder's 40.
-REALTIME_PRIORITY = 40
-
 def _positive(text: str) -> float:
     value = float(text)
     if not value > 0 or not math.isfinite(value):
@@ -626,10 +622,10 @@ def parser() -> argparse.ArgumentParser:
                             const=5.0, metavar='TIMEOUT',
                             help='wait (up to TIMEOUT s, default 5) until every topic has '
                             'a subscriber before playing')
-    play_group.add_argument('--realtime', type=int, nargs='?', const=REALTIME_PRIORITY,
+    play_group.add_argument('--realtime', type=int, nargs='?', const=RECORDER_PRIORITY,
                             metavar='PRIORITY',
                             help='play at SCHED_FIFO (priority PRIORITY, default '
-                            f"{REALTIME_PRIORITY}, below the graph's 50) with locked "
+                            f"{RECORDER_PRIORITY}, the recorder's: below the graph's) with locked "
                             'memory, so that a real-time graph on the same machine does not '
                             'delay the messages (a refusal is a warning; it plays on)')
     play_group.add_argument('--quiet', action='store_true', help='no summary line')
