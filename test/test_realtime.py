@@ -120,6 +120,9 @@ def test_every_thread_gets_policy_priority_and_affinity_and_memory_is_locked(
     assert sorted(c for c in fake.calls if c[0] == 'setaffinity') == [
         ('setaffinity', tid, {0, 1}) for tid in THREADS]
     assert [c for c in fake.calls if c[0] == 'mlockall'] == [('mlockall', MCL_CURRENT_OR_FUTURE)]
+    # Locked before any thread is real-time: faulting every page in (about 120 ms of CPU)
+    # at SCHED_FIFO would hold a CPU from the threads below it.
+    assert fake.calls[0] == ('mlockall', MCL_CURRENT_OR_FUTURE)
     name = {'fifo': 'SCHED_FIFO', 'rr': 'SCHED_RR'}[policy]
     assert realtime.describe(params) == f'{name} priority 70, CPUs [0, 1], memory locked'
 
@@ -128,13 +131,14 @@ def test_refusals_are_reported_not_raised(monkeypatch):
     fake = FakeOs(monkeypatch, refuse={'policy', 'cpus'}, mlock_errno=errno.ENOMEM)
     params = RealtimeParams(policy='fifo', priority=50, cpus=(1,), lock_memory=True)
     refused = realtime.apply_realtime(params)
-    assert [r.option for r in refused] == ['cpus', 'policy', 'lock_memory']
-    assert refused[0].request == 'CPU affinity [1]'
-    assert refused[1].request == 'scheduling policy SCHED_FIFO priority 50'
-    assert refused[2].request.startswith('locked memory (mlockall')
+    # Memory is locked first, while the process still has its ordinary policy.
+    assert [r.option for r in refused] == ['lock_memory', 'cpus', 'policy']
+    assert refused[0].request.startswith('locked memory (mlockall')
+    assert refused[1].request == 'CPU affinity [1]'
+    assert refused[2].request == 'scheduling policy SCHED_FIFO priority 50'
     assert [r.reason for r in refused] == [
-        f'{os.strerror(errno.EPERM)} (EPERM)', f'{os.strerror(errno.EPERM)} (EPERM)',
-        f'{os.strerror(errno.ENOMEM)} (ENOMEM)']
+        f'{os.strerror(errno.ENOMEM)} (ENOMEM)', f'{os.strerror(errno.EPERM)} (EPERM)',
+        f'{os.strerror(errno.EPERM)} (EPERM)']
     assert realtime.describe(params, refused) == ''
     assert ('mlockall', MCL_CURRENT_OR_FUTURE) in fake.calls  # asked, and refused
 

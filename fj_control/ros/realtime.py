@@ -110,7 +110,8 @@ def apply_realtime(params: RealtimeParams) -> list[Refusal]:
 
     Nothing is raised for a refusal: a node without the privilege runs on without the
     option. The defaults of :class:`RealtimeParams` change nothing. ``gc`` is applied first,
-    so that the start-up garbage is collected rather than frozen.
+    so that the start-up garbage is collected rather than frozen; then ``lock_memory``, while
+    the process still has its ordinary policy; then affinity and policy.
     """
     refused: list[Refusal] = []
     if params.gc in ('freeze', 'manual'):
@@ -118,6 +119,16 @@ def apply_realtime(params: RealtimeParams) -> list[Refusal]:
         gc.freeze()
         if params.gc == 'manual':
             gc.disable()
+    if params.lock_memory:
+        # Before the scheduling policy: locking faults in every mapped page (about 120 ms of
+        # CPU for a node process), which at SCHED_FIFO would hold a CPU from every thread
+        # of lower priority (a recorder) and from the running graph's threads of equal
+        # priority whenever a node starts (docs/performance.md, "Real-time options").
+        code = lock_memory()
+        if code:
+            refused.append(Refusal('lock_memory',
+                                   'locked memory (mlockall MCL_CURRENT | MCL_FUTURE)',
+                                   _reason(code)))
     tids = thread_ids()
     if params.cpus:
         cpus = set(params.cpus)
@@ -133,12 +144,6 @@ def apply_realtime(params: RealtimeParams) -> list[Refusal]:
                                 lambda tid: os.sched_setscheduler(tid, policy, sched), tids)
         if refusal is not None:
             refused.append(refusal)
-    if params.lock_memory:
-        code = lock_memory()
-        if code:
-            refused.append(Refusal('lock_memory',
-                                   'locked memory (mlockall MCL_CURRENT | MCL_FUTURE)',
-                                   _reason(code)))
     return refused
 
 
