@@ -6,7 +6,6 @@ the processes started here get the same environment (``ros_env``). rclpy in the 
 lives in its own context, spun by one executor thread; all waits here are plain timeouts.
 """
 
-import bisect
 from collections import defaultdict
 import contextlib
 import math
@@ -17,6 +16,7 @@ import subprocess
 import threading
 import time
 
+import numpy as np
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import GetParameters, SetParameters
 import rclpy
@@ -26,6 +26,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
 from fj_control.config.graph import REALTIME, spec
+from fj_control.config.topics import PERFORMANCE_COLUMNS
 from fj_control.ros.endpoints import stamp_ns
 from fj_control.tools.cli.run import find_executable
 
@@ -61,23 +62,42 @@ OBSERVER_PRIORITY = 10
 SERVICE_TIMEOUT_S = 30.0
 
 
-def against_bound_in_force(errors, widened, rho):
+def performance_rows(messages):
     """
-    Pair each ``(time, e)`` of ``errors`` with the bound in force: ``(|e|, bound)``.
+    Return the rows of ``controller/performance`` batches ``[(receive time, msg), ...]``.
+
+    Returns ``column -> array`` (:data:`PERFORMANCE_COLUMNS`; ``stamp`` is the joint-state
+    stamp answered, system clock s) and ``received``, each row's batch's receive time.
+    """
+    width = len(PERFORMANCE_COLUMNS)
+    blocks, received = [], []
+    for at, msg in messages:
+        assert msg.layout.dim[1].label == ','.join(PERFORMANCE_COLUMNS), msg.layout.dim[1]
+        block = np.asarray(msg.data, dtype=float).reshape(-1, width)
+        blocks.append(block)
+        received.extend([at] * len(block))
+    table = np.concatenate(blocks) if blocks else np.empty((0, width))
+    rows = {c: table[:, i] for i, c in enumerate(PERFORMANCE_COLUMNS)}
+    rows['received'] = np.asarray(received, dtype=float)
+    return rows
+
+
+def select_rows(rows, keep):
+    """Return the rows of :func:`performance_rows` where the boolean array ``keep`` is true."""
+    return {c: v[keep] for c, v in rows.items()}
+
+
+def outside_bound_in_force(rows, rho):
+    """
+    Return ``(stamp, |e|, bound)`` of the rows whose error is not inside the bound in force.
 
     The bound in force is the widened one (saturation-aware: above rho while the torque
-    saturates, back at it after), the ``widened_bound`` sample received nearest in time
-    (the controller publishes both for each step), and never less than ``rho``.
+    saturates, back at it after; each row has the one its step kept), never less than ``rho``.
     """
-    assert widened, 'no widened_bound received'
-    at = [t for t, _ in widened]
-    pairs = []
-    for t, e in errors:
-        k = min(bisect.bisect_left(at, t), len(at) - 1)
-        if k > 0 and t - at[k - 1] < at[k] - t:
-            k -= 1
-        pairs.append((abs(e), max(rho, widened[k][1])))
-    return pairs
+    bound = np.maximum(rows['widened_bound'], rho)
+    error = np.abs(rows['error'])
+    bad = ~(error < bound)
+    return list(zip(rows['stamp'][bad], error[bad], bound[bad]))
 
 
 def wait_until(predicate, timeout, interval=0.01):

@@ -110,9 +110,13 @@ def test_simulated_bag_loop_health_is_exact(sims):
     bag, _ = sims['default']
     lh = analyze_bag(bag).results['loop_health']
     assert lh['nominal_rate_hz'] == 1000.0
-    # Every per-period topic of the simulated bag (fj_control.tools.recording), /clock too.
-    assert len(lh['topics']) == 10
-    for name, t in lh['topics'].items():
+    # Every per-period topic of the simulated bag (fj_control.tools.recording), /clock too;
+    # the performance rows come in batches of telemetry_period = 0.1 s (100 steps).
+    topics = dict(lh['topics'])
+    batches = topics.pop('/controller/performance')
+    assert batches['count'] == 21 and batches['expected'] is None
+    assert len(topics) == 6
+    for name, t in topics.items():
         assert t['count'] == t['expected'] == 2001, name
         assert t['missing'] == 0
         assert t['rate_hz'] == pytest.approx(1000.0, rel=1e-12)

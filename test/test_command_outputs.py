@@ -10,6 +10,7 @@ for discovery, then asserts on the match counts and on messages actually taken.
 import math
 import time
 
+import numpy as np
 import pytest
 import rclpy
 from rclpy.node import Node
@@ -18,6 +19,7 @@ from rclpy.qos import qos_profile_sensor_data, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
+from fj_control.config.topics import PER_STEP_TOPICS, PERFORMANCE_COLUMNS, PERFORMANCE_TOPIC
 from fj_control.core.signals import DisturbanceEstimate, Reference
 from fj_control.ros import watchdog_node
 from fj_control.ros.command_outputs import WATCHDOG_MARK
@@ -126,6 +128,45 @@ def test_every_output_carries_the_one_torque_in_its_drivers_layout(ros):
         node.destroy_node()
 
 
+@pytest.mark.parametrize('telemetry', ['batched', 'per_step'])
+def test_every_step_is_one_performance_row_and_float64_copies_only_when_asked(ros, telemetry):
+    node = build(ControllerNode, reference_blend='none', telemetry=telemetry)
+    try:
+        sent = capture(node)
+        batches = []
+        node.performance.pub.publish = batches.append
+        copies = {name: [] for name in node.telemetry}
+        for name, pub in node.telemetry.items():
+            pub.publish = copies[name].append
+        stamps = [1_765_000_000_000_000_000 + k * 1_000_000 for k in range(5)]
+        expected = []
+        for k, stamp in enumerate(stamps):
+            sample = JointSample(stamp, (0.1 - 0.01 * k, 0.1), (0.0, 0.0), (0.0, 0.0))
+            assert node.step(k * 0.001, 0.001, sample, Reference(0.0, 0.0),
+                             DisturbanceEstimate(0, 0))
+            ctl = node.controller
+            expected.append([stamp * 1e-9, ctl.error, ctl.bound, ctl.transformed_error,
+                             ctl.widened_bound, sent['float64'][-1].data])
+        assert not batches  # telemetry_period (0.1 s) has not passed: nothing sent yet
+        assert node.performance.flush() and not node.performance.flush()
+        assert len(batches) == 1
+        msg = batches[0]
+        assert [d.label for d in msg.layout.dim] == ['sample', ','.join(PERFORMANCE_COLUMNS)]
+        assert [d.size for d in msg.layout.dim] == [5, len(PERFORMANCE_COLUMNS)]
+        rows = np.asarray(msg.data).reshape(5, -1)
+        np.testing.assert_array_equal(rows, np.asarray(expected))
+        # the error column is q - y_d (no blend here), the torque the one sent
+        np.testing.assert_allclose(rows[:, 1], [0.1 - 0.01 * k for k in range(5)], atol=1e-15)
+        if telemetry == 'batched':
+            assert not copies
+        else:
+            assert sorted(copies) == sorted(PER_STEP_TOPICS)
+            assert [m.data for m in copies['tracking_error']] == list(rows[:, 1])
+            assert [m.data for m in copies['performance_bound']] == list(rows[:, 2])
+    finally:
+        node.destroy_node()
+
+
 def test_lockstep_answers_a_repeated_step_on_every_output_with_its_stamp(ros):
     node = build(ControllerNode, command_outputs=ALL_OUTPUTS, lockstep=True)
     try:
@@ -151,10 +192,10 @@ def test_lockstep_first_step_waits_for_the_error_subscribers_asked(ros):
                                               velocity=[0.0, 0.0], effort=[0.0, 0.0])}
         for name, msg in inputs.items():
             node._handlers[name](msg)
-        # Complete, but nobody reads tracking_error yet: unanswered.
+        # Complete, but nobody reads the performance rows yet: unanswered.
         assert not sent['float64'] and node.mode.answered is None
-        reader.create_subscription(Float64, 'tracking_error', lambda m: None, 10)
-        pub = node.telemetry['tracking_error']
+        reader.create_subscription(Float64MultiArray, PERFORMANCE_TOPIC, lambda m: None, 10)
+        pub = node.performance.pub
         assert wait_for(lambda: pub.get_subscription_count() >= 1)
         node._handlers['joint_states'](inputs['joint_states'])  # the plant sends it again
         assert len(sent['float64']) == 1 and node.mode.answered == 0

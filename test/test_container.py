@@ -85,26 +85,28 @@ def test_container_runs_next_to_a_separate_driver(ros_env):
     import time
 
     from node_harness import (
-        against_bound_in_force,
         FREERUN_PARAMS,
         node_process,
+        outside_bound_in_force,
+        performance_rows,
         Process,
         REALTIME_ARGS,
         Recorder,
         Ros,
+        select_rows,
         wait_until,
     )
-    from std_msgs.msg import Float64
+    from std_msgs.msg import Float64, Float64MultiArray
 
     from fj_control.config.graph import CONTAINER
     from fj_control.config.schema import load_node
+    from fj_control.config.topics import PERFORMANCE_TOPIC
     from fj_control.tools.cli.run import find_executable
 
     files = [a for f in FREERUN_PARAMS for a in ('--params-file', f)]
     ctl = load_node(FREERUN_PARAMS, 'controller')
     ros = Ros('driver_container_test', realtime=True)
-    rec = Recorder(ros, {'torque_command': Float64, 'tracking_error': Float64,
-                         'widened_bound': Float64})
+    rec = Recorder(ros, {'torque_command': Float64, PERFORMANCE_TOPIC: Float64MultiArray})
     plant = node_process('plant', [*files, *REALTIME_ARGS], ros_env)
     container = Process([find_executable(CONTAINER), '--nodes', 'estimator', 'controller',
                          'trajectory', '--ros-args', *files, *REALTIME_ARGS], ros_env)
@@ -113,10 +115,9 @@ def test_container_runs_next_to_a_separate_driver(ros_env):
                              30.0)
         assert started, f'no torque:\n{container.output}\n{plant.output}'
         time.sleep(ctl['performance'].settling_time + 1.5)
-        end = time.monotonic()
+        end, end_wall = time.monotonic(), time.time()
         last = [v.data for t, v in rec.get('torque_command') if t > end - 1.0]
-        errors = [(t, v.data) for t, v in rec.get('tracking_error') if t > end - 1.0]
-        widened = [(t, v.data) for t, v in rec.get('widened_bound') if t > end - 1.1]
+        rows = performance_rows(rec.get(PERFORMANCE_TOPIC))
     finally:
         codes = (container.stop(), plant.stop())
         ros.close()
@@ -125,6 +126,8 @@ def test_container_runs_next_to_a_separate_driver(ros_env):
     assert all(math.isfinite(v) and abs(v) <= ctl['controller'].torque_limit for v in last)
     assert any(v != 0.0 for v in last), 'only zero torque: not controlling'
     # Each error against the bound in force (the widened one while the torque saturates).
-    pairs = against_bound_in_force(errors, widened, ctl['performance'].final_bound)
-    outside = [(e, b) for e, b in pairs if e >= b]
-    assert pairs and not outside, (outside[:5], container.output)
+    # The steps of the last second (by the stamps of the joint states they answered).
+    judged = select_rows(rows, rows['stamp'] > end_wall - 1.0)
+    outside = outside_bound_in_force(judged, ctl['performance'].final_bound)
+    assert judged['error'].size > 300 and not outside, (judged['error'].size, outside[:5],
+                                                        container.output)

@@ -42,7 +42,10 @@ CONTROLLER = dict(warmup=0.0, stamp_max_age=60.0, executor='single_threaded',
                   fault_auto_reset=0.0,
                   # The law as printed (no start blend, no widening): the tests compute its
                   # error, bound and start check by hand.
-                  reference_blend='none', bound_widening='none')
+                  reference_blend='none', bound_widening='none',
+                  # Each step's error and bound as a message of its own, captured per step
+                  # (the same values as the performance rows: test_command_outputs).
+                  telemetry='per_step')
 NOT_JS = ('reference', 'disturbance_estimate')
 
 

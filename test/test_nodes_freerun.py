@@ -2,9 +2,9 @@
 The free-running graph at 1 kHz holds the prescribed bound after T1.
 
 ``fj-run`` runs plant, estimator, controller and trajectory on wall-clock timers for
-``DURATION_S``, as separate processes and composed in one container process. The test node
-records the controller's ``tracking_error`` and
-``performance_bound``; once the bound has reached rho_inf (T1 after the controller's first
+``DURATION_S``, as separate processes and composed in one container process. The test's
+recorder takes the controller's ``controller/performance`` rows (each step's stamp, error,
+bound, widened bound); once the bound has reached rho_inf (T1 after the controller's first
 step) every error must lie inside the bound in force (rho_inf, or the widened bound while
 the torque saturates: the saturation-aware bound); a stall of the machine may restart rho
 (a fault that clears by itself, the law's re-entry after the stall), and then the longest
@@ -25,7 +25,8 @@ import subprocess
 import sys
 import time
 
-from node_harness import against_bound_in_force, FREERUN_PARAMS, Process, wait_until
+from node_harness import FREERUN_PARAMS, outside_bound_in_force, Process, select_rows, wait_until
+import numpy as np
 import pytest
 
 from fj_control.config.schema import load_node
@@ -42,6 +43,7 @@ START_TIMEOUT_S = 60.0
 WARMUP_S = 1.0
 #: Generous: the achieved rate only has to show the loop ran at the order of 1 kHz.
 MIN_RATE_HZ = 200.0
+#: Of a stretch at rho_inf that a restart ended, its last MARGIN_S (the stall) is not judged.
 MARGIN_S = 0.1
 #: The graph's rate (config/default.yaml's rate_hz).
 RATE_HZ = load_node(PARAMS, 'plant')['loop'].rate_hz
@@ -65,8 +67,7 @@ def test_free_running_graph_holds_the_bound_after_t1(ros_env, tmp_path, composed
     # The test's recorder is a process of its own, real-time below the graph (topic_dump.py).
     ready = tmp_path / 'dump_ready'
     dump = subprocess.Popen([sys.executable, str(ROOT / 'test' / 'topic_dump.py'),
-                             str(START_TIMEOUT_S + 60.0), str(ready),
-                             'tracking_error', 'performance_bound', 'widened_bound'],
+                             str(START_TIMEOUT_S + 60.0), str(ready)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=ros_env)
     if not wait_until(ready.exists, START_TIMEOUT_S):
@@ -100,48 +101,42 @@ def test_free_running_graph_holds_the_bound_after_t1(ros_env, tmp_path, composed
             dump.kill()
     assert out, f'topic_dump printed nothing (exit {dump.returncode}):\n{err}'
     data = json.loads(out)
-    errors, bounds = data['tracking_error'], data['performance_bound']
+    table = np.asarray(data['rows'], dtype=float).reshape(-1, len(data['columns']))
+    rows = {c: table[:, i] for i, c in enumerate(data['columns'])}
+    stamps, bounds = rows['stamp'], rows['bound']
     rates = _rates(proc.output)
     report = [line for line in proc.output.splitlines() if '[controller]:' in line]
-    print(f'\nfree-running achieved rates (Hz): {rates}; recorded {len(bounds)} '
-          f'performance_bound, {len(errors)} tracking_error messages\n{report[-1]}')
+    print(f'\nfree-running achieved rates (Hz): {rates}; recorded {stamps.size} steps '
+          f'(controller/performance rows)\n{report[-1]}')
     assert set(rates) >= {'plant', 'estimator', 'controller', 'trajectory'}, proc.output
     # Generous: the loop ran at the order of 1 kHz (two cores, four nodes, the test).
     assert min(rates.values()) >= MIN_RATE_HZ, rates
-    assert errors and bounds, (proc.output, err)
-    assert all(math.isfinite(v) for _, v in errors + bounds)
-    assert all(v >= perf.final_bound for _, v in bounds)
-    # T1 passed when the bound reached rho_inf; errors received from then on (plus a margin
-    # for the two topics' transport) must be inside it. A stall of the machine can end a
-    # stretch at rho_inf: a fault that clears by itself, or the law's re-entry after the
-    # stall (saturation_restart) restarts rho from rho(0). Judge the longest stretch at
-    # rho_inf, and of a stretch that a restart ended not its last MARGIN_S (the stall).
-    stretches, first = [], None
-    for i, (_, v) in enumerate(bounds + [(math.inf, math.nan)]):
-        if v == perf.final_bound and first is None:
-            first = i
-        elif v != perf.final_bound and first is not None:
-            stretches.append((first, i))
-            first = None
+    assert stamps.size, (proc.output, err)
+    assert np.all(np.diff(stamps) > 0), 'performance rows out of order or repeated'
+    assert np.isfinite(table).all()
+    assert np.all(bounds >= perf.final_bound)
+    # T1 passed when the bound reached rho_inf; every step from then on must be inside it.
+    # A stall of the machine can end a stretch at rho_inf: a fault that clears by itself,
+    # or the law's re-entry after the stall (saturation_restart) restarts rho from rho(0).
+    # Judge the longest stretch at rho_inf (by the stamps of its steps: the joint states'
+    # times), and of a stretch that a restart ended not its last MARGIN_S (the stall).
+    at_inf = np.concatenate([[False], bounds == perf.final_bound, [False]])
+    edges = np.flatnonzero(np.diff(at_inf.astype(int)))
+    stretches = list(zip(edges[::2], edges[1::2]))  # [start, end) row indices
     assert stretches, 'the bound never reached rho_inf'
-    start, end = max(stretches, key=lambda s: s[1] - s[0])
-    reached = bounds[start][0]
-    left = bounds[end][0] - MARGIN_S if end < len(bounds) else math.inf
-    # Each against the bound in force: the widened one while the torque saturates.
-    after = against_bound_in_force([(t, v) for t, v in errors
-                                    if reached + MARGIN_S < t < left],
-                                   data['widened_bound'], perf.final_bound)
-    # How long the bound stayed at rho_inf, from the steps received (not from this reader's
-    # receive times, which a dump starved below the graph compresses into its catch-up at
-    # the end): the controller steps once per joint state, and the plant publishes at most
-    # one per half period, so n steps span at least n half periods.
-    steps_at_inf = end - start
-    controlled = steps_at_inf * 0.5 / RATE_HZ
-    worst = max(e for e, _ in after)
-    print(f'bound at rho_inf for at least {controlled:.2f} s ({steps_at_inf} steps '
-          f'received): {len(after)} errors checked, max |e| {worst:.3g} rad (rho_inf = '
-          f'{perf.final_bound} rad, widened to at most {max(b for _, b in after):.3g} rad)')
-    assert controlled >= MIN_AT_INF_S and len(after) >= 0.5 * steps_at_inf, \
-        (controlled, len(after), steps_at_inf)
-    outside = [(e, b) for e, b in after if e >= b]
+    start, end = max(stretches, key=lambda s: stamps[s[1] - 1] - stamps[s[0]])
+    left = stamps[end - 1] - MARGIN_S if end < stamps.size else math.inf
+    keep = np.zeros(stamps.size, bool)
+    keep[start:end] = True
+    after = select_rows(rows, keep & (stamps < left))
+    controlled = stamps[end - 1] - stamps[start]
+    worst = float(np.max(np.abs(after['error'])))
+    print(f'bound at rho_inf for {controlled:.2f} s ({end - start} steps): '
+          f'{after["error"].size} errors checked, max |e| {worst:.3g} rad (rho_inf = '
+          f'{perf.final_bound} rad, widened to at most {np.max(after["widened_bound"]):.3g} '
+          'rad)')
+    # The loop answered at the order of 1 kHz over the stretch judged (generous).
+    assert controlled >= MIN_AT_INF_S and end - start >= MIN_RATE_HZ * controlled, \
+        (controlled, end - start)
+    outside = outside_bound_in_force(after, perf.final_bound)
     assert not outside, (outside[:5], '\n'.join(report))

@@ -8,24 +8,34 @@ available ones) and watches the topics. What each state does is test_lifecycle's
 (in-process); here: the services exist under the node names, report the states, move them,
 refuse a transition that is not available, and the published topics follow (nothing from
 an unconfigured node; from an inactive controller the fault reaction, the default hold,
-within its torque limit and without a control step, so no tracking_error; control once
+within its torque limit and without a control step, so no performance row; control once
 active; the reaction again after deactivation, control again after re-activation). A
 JointTrajectory published to ``/trajectory/joint_trajectory`` is followed to its last
 point.
 """
 
+import math
 import time
 
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
-from node_harness import FREERUN_PARAMS, Process, REALTIME_ARGS, Recorder, Ros, wait_until
+from node_harness import (
+    FREERUN_PARAMS,
+    performance_rows,
+    Process,
+    REALTIME_ARGS,
+    Recorder,
+    Ros,
+    wait_until,
+)
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from fj_control.config.graph import CONTAINER
 from fj_control.config.schema import load_node
+from fj_control.config.topics import PERFORMANCE_TOPIC
 from fj_control.tools.cli.run import find_executable
 
 MANAGED = ('estimator', 'controller', 'trajectory')
@@ -65,7 +75,13 @@ def test_lifecycle_services_move_the_nodes_and_the_topics_follow(ros_env):
     files = [a for f in FREERUN_PARAMS for a in ('--params-file', f)]
     ros = Ros('lifecycle_test', realtime=True)
     rec = Recorder(ros, {'joint_states': JointState, 'torque_command': Float64,
-                         'reference': JointState, 'tracking_error': Float64})
+                         'reference': JointState, PERFORMANCE_TOPIC: Float64MultiArray})
+
+    def steps(since_wall=-math.inf):
+        """Stamps of the control steps (performance rows) answering states after since_wall."""
+        stamps = performance_rows(rec.get(PERFORMANCE_TOPIC))['stamp']
+        return stamps[stamps > since_wall]
+
     container = Process([find_executable(CONTAINER), '--ros-args', *files, *REALTIME_ARGS,
                          '-p', 'autostart:=false'], ros_env)
     trajectory_pub = ros.node.create_publisher(
@@ -89,14 +105,13 @@ def test_lifecycle_services_move_the_nodes_and_the_topics_follow(ros_env):
         configured = time.monotonic()
         assert wait_until(lambda: len(torques_since(rec, configured)) > 200, WAIT_S)
         assert all(abs(v) <= HOLD_LIMIT for v in torques_since(rec, configured))
-        assert not rec.get('reference') and not rec.get('tracking_error')
+        assert not rec.get('reference') and not rec.get(PERFORMANCE_TOPIC)
 
         # The controller first (with start: command the trajectory starts on its torque).
         for n in MANAGED:
             assert change(ros, n, 'activate'), (n, container.output)
         assert [state(ros, n) for n in MANAGED] == ['active'] * 3
-        assert wait_until(lambda: len(rec.get('tracking_error')) > 500, WAIT_S), \
-            container.output
+        assert wait_until(lambda: steps().size > 500, WAIT_S), container.output
 
         # A JointTrajectory from now (stamp 0): its last point held at rest.
         msg = JointTrajectory(joint_names=['fj_link'])
@@ -117,16 +132,16 @@ def test_lifecycle_services_move_the_nodes_and_the_topics_follow(ros_env):
         # Deactivated: the reaction again and no control step, while the reference goes on.
         # (0.2 s: what the controller published before the transition has arrived by then.)
         assert change(ros, 'controller', 'deactivate')
+        off_wall = time.time()  # the transition is done: no step answers a later state
         assert state(ros, 'controller') == 'inactive'
         off = time.monotonic()
         assert wait_until(lambda: len(torques_since(rec, off + 0.2)) > 200, WAIT_S)
         assert all(abs(v) <= HOLD_LIMIT for v in torques_since(rec, off + 0.2))
-        assert not received(rec, 'tracking_error', off + 0.2)
+        assert not steps(off_wall).size
         assert received(rec, 'reference', off + 0.2)
         # Re-activated: controlling again.
         assert change(ros, 'controller', 'activate')
-        on = time.monotonic()
-        assert wait_until(lambda: received(rec, 'tracking_error', on), WAIT_S)
+        assert wait_until(lambda: steps(off_wall).size, WAIT_S)
         assert state(ros, 'controller') == 'active'
     finally:
         code = container.stop()

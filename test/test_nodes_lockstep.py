@@ -5,7 +5,7 @@ A lockstep run of the four nodes reproduces the offline closed loop, bit for bit
 and trajectory as separate processes (and, with ``--composed``, in one container process);
 the test node records ``joint_states`` (stamped: the
 measured state and the torque applied, so every output of every node in the loop) and the
-controller's ``tracking_error``.
+controller's performance rows (each step's error).
 Every one of the 1001 steps must agree with :class:`fj_control.sim.offline.ClosedLoop` on the
 same params file within 1e-9 rad (float64 over CDR is exact, and the nodes call the core in the
 offline order with the same numbers, so the difference is expected to be exactly 0), and two
@@ -17,13 +17,14 @@ falls behind slows the steps instead.
 from pathlib import Path
 import sys
 
-from node_harness import Process, Recorder, Ros, wait_until
+from node_harness import performance_rows, Process, Recorder, Ros, wait_until
 import numpy as np
 import pytest
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64MultiArray
 
 from fj_control.config.schema import closed_loop
+from fj_control.config.topics import PERFORMANCE_TOPIC
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = [str(ROOT / 'config' / 'default.yaml')]
@@ -41,11 +42,11 @@ def lockstep_run(env, composed=False):
     """Run the graph once in lockstep; return the recorded arrays and fj-run's output."""
     ros = Ros('lockstep_recorder')
     try:
-        # Subscribe to tracking_error first, and to joint_states (which the plant counts
+        # Subscribe to the performance rows first, and to joint_states (which the plant counts
         # before its first step: min_subscribers 3) only once the controller is matched
         # and the plant's publisher is known: the new reader then matches it at once,
         # before the plant sees it and starts, so that nothing of step 0 is missed.
-        rec = Recorder(ros, {'tracking_error': Float64})
+        rec = Recorder(ros, {PERFORMANCE_TOPIC: Float64MultiArray})
         proc = Process([sys.executable, '-m', 'fj_control.tools.cli.run', *PARAMS, '--no-record',
                         '--lockstep', '--duration', str(DURATION),
                         '-p', 'plant.min_subscribers:=3',
@@ -55,7 +56,7 @@ def lockstep_run(env, composed=False):
                         '-p', 'controller.min_error_subscribers:=1',
                         *(['--composed'] if composed else [])], env)
         try:
-            matched = wait_until(lambda: rec.matched('tracking_error'), 20.0)
+            matched = wait_until(lambda: rec.matched(PERFORMANCE_TOPIC), 20.0)
             assert matched, f'the controller did not appear:\n{proc.output}'
             assert wait_until(lambda: ros.node.count_publishers('joint_states'), 20.0)
             rec.subscribe('joint_states', JointState)
@@ -64,7 +65,10 @@ def lockstep_run(env, composed=False):
         finally:
             proc.stop()
         n = int(round(DURATION * 1000)) + 1
-        wait_until(lambda: len(rec.get('tracking_error')) >= n, 2.0)
+        wait_until(lambda: performance_rows(rec.get(PERFORMANCE_TOPIC))['stamp'].size >= n, 2.0)
+        rows = performance_rows(rec.get(PERFORMANCE_TOPIC))
+        row_ns = np.round(rows['stamp'] * 1e9).astype(np.int64).tolist()
+        assert row_ns == [k * 1_000_000 for k in range(n)], 'a step without its one row'
         js = rec.by_stamp('joint_states')
         stamps = sorted(js)
         missed = sorted({k * 1_000_000 for k in range(n)} - set(stamps))
@@ -78,7 +82,7 @@ def lockstep_run(env, composed=False):
             'theta_rate': [js[s].velocity[1] for s in stamps],
             'applied': [js[s].effort[1] for s in stamps],
             'spring': [js[s].effort[0] for s in stamps],
-            'tracking_error': [m.data for _, m in rec.get('tracking_error')],
+            'tracking_error': rows['error'],
         }
         return {k: np.array(v) for k, v in arrays.items()}, proc.output
     finally:

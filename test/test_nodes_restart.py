@@ -22,7 +22,7 @@ the tracking error is inside rho(t) once rho has come down to rho_inf again. A r
 controller starts as at start-up, so it latches a fault when |e(0)| >= rho(0) (after a node
 was away the joint swings freely, far from y_d): the test then resets until it starts.
 
-The test node records torque_command, joint_states, tracking_error, performance_bound and
+The test node records torque_command, joint_states, the controller's performance rows and
 /diagnostics for the whole run. The invariant over all of it: every torque finite and
 within torque_limit, whatever was killed.
 
@@ -53,15 +53,16 @@ import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
-from node_harness import against_bound_in_force, FREERUN_PARAMS, Process, Ros, wait_until
+from node_harness import FREERUN_PARAMS, performance_rows, Process, Ros, wait_until
 import pytest
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
 from fj_control.bag import open_bag
 from fj_control.config.graph import ControllerShellParams, graph, PlantShellParams
 from fj_control.config.schema import load_node, LoopParams
+from fj_control.config.topics import PERFORMANCE_TOPIC
 from fj_control.ros.endpoints import stamp_ns
 from fj_control.tools.cli.run import child_environment, find_executable
 
@@ -121,16 +122,17 @@ class Watch:
         self.stamped: list[tuple[float, int, float]] = []
         #: (time, stamp ns, motor effort, link position)
         self.joints: list[tuple[float, int, float, float]] = []
-        self.errors: list[tuple[float, float]] = []
+        #: the controller's performance rows, at the time of the joint state each answered
+        #: (its stamp on this clock): (time, error, bound, widened bound)
+        self.performance: list[tuple[float, float, float, float]] = []
         self.bounds: list[tuple[float, float]] = []
-        self.widened: list[tuple[float, float]] = []
         self.status: list[tuple[float, str, int, dict]] = []
         deep = 100000
         node = ros.node
         node.create_subscription(Float64, 'torque_command', self._add(self.torques), deep)
-        node.create_subscription(Float64, 'tracking_error', self._add(self.errors), deep)
-        node.create_subscription(Float64, 'performance_bound', self._add(self.bounds), deep)
-        node.create_subscription(Float64, 'widened_bound', self._add(self.widened), deep)
+        # Stamps are system-clock times; this test's windows are monotonic ones.
+        self._to_monotonic = time.monotonic() - time.time()
+        node.create_subscription(Float64MultiArray, PERFORMANCE_TOPIC, self._performance, deep)
         node.create_subscription(JointState, 'joint_states', self._joint, deep)
         node.create_subscription(JointState, 'torque_command_stamped', self._stamped, deep)
         node.create_subscription(DiagnosticArray, '/diagnostics', self._diagnostics, deep)
@@ -140,6 +142,15 @@ class Watch:
             with self.lock:
                 into.append((time.monotonic(), msg.data))
         return on_message
+
+    def _performance(self, msg):
+        rows = performance_rows([(0.0, msg)])
+        at = rows['stamp'] + self._to_monotonic
+        entries = list(zip(at.tolist(), rows['error'].tolist(), rows['bound'].tolist(),
+                           rows['widened_bound'].tolist()))
+        with self.lock:
+            self.performance.extend(entries)
+            self.bounds.extend((t, b) for t, _, b, _ in entries)
 
     def _joint(self, msg):
         effort = msg.effort[msg.name.index(MOTOR)]
@@ -223,10 +234,11 @@ class Graph:
 
 def rho_starts(bounds: list[tuple[float, float]]) -> list[float]:
     """
-    Receive times at which rho started again: rho(0), or any rise (rho only falls in a run).
+    Return the times (of the steps' joint states) at which rho started again.
 
-    A rise, not only rho(0) itself: this reader may miss the one sample at rho(0) (it shares
-    the machine with the graph), and the run after it would be judged from the one before.
+    rho(0), or any rise (rho only falls in a run). A rise, not only rho(0) itself: this
+    reader may miss the batch with the sample at rho(0) (a controller killed before it sent
+    it), and the run after it would be judged from the one before.
     """
     return [t for k, (t, v) in enumerate(bounds)
             if v == RHO0 or (k > 0 and v > bounds[k - 1][1])]
@@ -496,9 +508,9 @@ def test_control_resumes_and_the_error_is_back_inside_the_bound(run, name):
     reached = next(t for t, v in bounds if t >= since and v == RHO_INF)
     # The bound in force is the widened one (saturation-aware: it exceeds rho while the
     # torque saturates and returns to it after; a CI run saw |e| 0.0227 inside a widened
-    # 0.036): each error against the widened bound published with it (the nearest in time).
-    pairs = against_bound_in_force(watch.get('errors', reached + SLACK_S, end),
-                                   watch.get('widened', reached, end + SLACK_S), RHO_INF)
+    # 0.036): each step's error against the widened bound of the same step.
+    pairs = [(abs(e), max(RHO_INF, w))
+             for _, e, _, w in watch.get('performance', reached + SLACK_S, end)]
     errors = [e for e, _ in pairs]
     if phase.get('stalls'):
         # Control did resume (checked above) but in the run started after a stall, not
@@ -535,7 +547,11 @@ def test_recorder_killed_mid_run_leaves_a_repairable_bag(run):
     # What the bag holds is complete and in order: every joint state the test received in
     # its span is in it, once.
     assert all(a < b for a, b in zip(stamps, stamps[1:]))
-    assert {s for s in received if stamps[0] <= s <= stamps[-1]} <= set(stamps)
+    missing = sorted({s for s in received if stamps[0] <= s <= stamps[-1]} - set(stamps))
+    assert not missing, (f'{len(missing)} of the joint states received in the bag\'s span '
+                         f'are not in it, from {missing[0] * 1e-9:.3f} to '
+                         f'{missing[-1] * 1e-9:.3f} s (the bag spans {stamps[0] * 1e-9:.3f} to '
+                         f'{stamps[-1] * 1e-9:.3f} s)\n{repair.stdout}')
     assert torques and all(math.isfinite(v) and abs(v) <= TORQUE_LIMIT for v in torques)
     # The recorder started in its place holds the rest of the run, finished by SIGINT:
     # the plant's stop, the controller's fault on /diagnostics, and the recovery.

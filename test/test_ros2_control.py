@@ -17,7 +17,8 @@ update thread), which hold the loop against other load on the machine.
 
 Checked: once rho has stayed at rho_inf for :data:`AT_INF_S` since its last restart (a
 stall of the machine beyond command_timeout restarts it), |e| inside the bound in force over
-that stretch (rho_inf, widened while the torque saturates),
+that stretch (rho_inf, widened while the torque saturates; the controller's performance
+rows, a step each),
 with commands of the group's layout (the wrist's entry 0, the motor's finite within
 torque_limit); then the controller's process is killed (SIGKILL) and the driver, which
 holds the last command until then, applies zero within command_timeout + check_period
@@ -33,20 +34,23 @@ import sys
 import time
 
 from node_harness import (
-    against_bound_in_force,
     FREERUN_PARAMS,
+    outside_bound_in_force,
+    performance_rows,
     Process,
     REALTIME_ARGS,
     Recorder,
     Ros,
+    select_rows,
     wait_until,
 )
 import numpy as np
-from std_msgs.msg import Float64, Float64MultiArray
+from std_msgs.msg import Float64MultiArray
 
 from fj_control.config.graph import CONTAINER, WATCHDOG
 from fj_control.config.schema import load_node
 from fj_control.config.shells import WatchdogShellParams
+from fj_control.config.topics import PERFORMANCE_TOPIC
 from fj_control.ros.command_outputs import WATCHDOG_MARK
 from fj_control.tools.cli.run import find_executable
 
@@ -65,8 +69,6 @@ ZERO_HELD_S = 0.3
 KILL_LEAD_NS = 200_000_000
 #: A driver cycle (1 ms) and a command's transport to it, with a margin, s.
 DRIVER_JITTER_S = 0.01
-#: Transport margin between performance_bound and tracking_error of one step, s.
-MARGIN_S = 0.05
 
 
 def _marked(msg):
@@ -81,8 +83,7 @@ def test_a_ros2_control_driver_is_controlled_and_zeroed_when_the_controller_dies
     rho_inf, limit = ctl['performance'].final_bound, ctl['controller'].torque_limit
     ros = Ros('ros2_control_test', realtime=True)
     rec = Recorder(ros, {'/effort_controller/commands': Float64MultiArray,
-                         'tracking_error': Float64, 'performance_bound': Float64,
-                         'widened_bound': Float64})
+                         PERFORMANCE_TOPIC: Float64MultiArray})
     reads_path = tmp_path / 'driver_reads.npz'
     outputs_file = tmp_path / 'command_outputs.yaml'
     outputs_file.write_text(
@@ -105,17 +106,16 @@ def test_a_ros2_control_driver_is_controlled_and_zeroed_when_the_controller_dies
         # restarts from rho(0) (bound_exit restart), as on hardware, and the test waits for
         # the next stretch.
         def stretch():
-            bounds = rec.get('performance_bound')
-            wide = [t for t, m in bounds if m.data != rho_inf]
-            at = [t for t, m in bounds if m.data == rho_inf and (not wide or t > wide[-1])]
-            return at and at[-1] - at[0] >= AT_INF_S and (at[0], at[-1])
-        found = wait_until(stretch, 30.0)
-        assert found, 'rho never stayed at rho_inf for AT_INF_S'
-        since, end = found[0] + MARGIN_S, found[1]
+            rows = performance_rows(rec.get(PERFORMANCE_TOPIC))
+            wide = np.flatnonzero(rows['bound'] != rho_inf)
+            first = int(wide[-1]) + 1 if wide.size else 0
+            stamps = rows['stamp'][first:]
+            return (stamps.size and stamps[-1] - stamps[0] >= AT_INF_S
+                    and select_rows(rows, np.arange(rows['stamp'].size) >= first))
+        judged = wait_until(stretch, 30.0)
+        assert judged, 'rho never stayed at rho_inf for AT_INF_S'
+        end = time.monotonic()
         commands = [m for t, m in rec.get('/effort_controller/commands') if t > end - 1.0]
-        errors = [(t, m.data) for t, m in rec.get('tracking_error') if since < t <= end]
-        widened = [(t, m.data) for t, m in rec.get('widened_bound')
-                   if since - MARGIN_S < t <= end + MARGIN_S]
         killed_ns = time.time_ns()
         controller.proc.kill()
         # The driver runs on until ZERO_HELD_S past the zero's deadline.
@@ -145,10 +145,10 @@ def test_a_ros2_control_driver_is_controlled_and_zeroed_when_the_controller_dies
     assert changes > 300, (changes, len(applied), outputs)
     assert all(len(m.data) == 2 and m.data[0] == 0.0 for m in commands)
     assert all(math.isfinite(m.data[1]) and abs(m.data[1]) <= limit for m in commands)
-    assert len(errors) > 100, (len(errors), outputs)
-    # Each error against the bound in force (the widened one while the torque saturates).
-    pairs = against_bound_in_force(errors, widened, rho_inf)
-    outside = [(e, b) for e, b in pairs if e >= b]
+    assert judged['error'].size > 100, (judged['error'].size, outputs)
+    # Each step's error against the bound in force (the widened one while the torque
+    # saturates).
+    outside = outside_bound_in_force(judged, rho_inf)
     assert not outside, (outside[:5], outputs)
 
     # The controller's last command, and the watchdog's zeros (marked, all zero). Not

@@ -1,15 +1,17 @@
 """
-Record Float64 topics for a while and print them as JSON: a recorder to run niced.
+Record the controller's performance rows and print them as JSON: a recorder below the graph.
 
-    python topic_dump.py SECONDS READY_FILE TOPIC [TOPIC ...]
+    python topic_dump.py SECONDS READY_FILE
 
-Records until SECONDS have passed or SIGINT/SIGTERM comes, whichever is first; prints
-``{topic: [[receive time (monotonic s), value], ...]}`` on stdout at the end, and creates
-READY_FILE once it is subscribed (a graph started after that loses nothing to its start-up).
-Used by test_nodes_freerun.py as a separate process at SCHED_FIFO priority
-:data:`PRIORITY` when the machine allows it (node_harness.OBSERVER_PRIORITY, which says
-why: ordinary load cannot starve the instrument, the real-time graph always preempts it;
-niced to +19 instead, it once had not finished importing rclpy 6 s into the run).
+Records ``controller/performance`` (std_msgs/Float64MultiArray batches, a row per step:
+:data:`fj_control.config.topics.PERFORMANCE_COLUMNS`) until SECONDS have passed or
+SIGINT/SIGTERM comes, whichever is first; prints ``{"columns": [...], "rows": [[...], ...]}``
+on stdout at the end, and creates READY_FILE once it is subscribed (a graph started after
+that loses nothing to its start-up). Used by test_nodes_freerun.py as a separate process at
+SCHED_FIFO priority :data:`PRIORITY` when the machine allows it
+(node_harness.OBSERVER_PRIORITY, which says why: ordinary load cannot starve the instrument,
+the real-time graph always preempts it; niced to +19 instead, it once had not finished
+importing rclpy 6 s into the run).
 """
 
 import json
@@ -23,7 +25,9 @@ import rclpy
 from rclpy.experimental import EventsExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64MultiArray
+
+from fj_control.config.topics import PERFORMANCE_COLUMNS, PERFORMANCE_TOPIC
 
 #: SCHED_FIFO priority of the dump's spinning thread (its DDS threads one above):
 #: node_harness.OBSERVER_PRIORITY.
@@ -31,7 +35,7 @@ PRIORITY = 10
 
 
 def main():
-    seconds, ready, topics = float(sys.argv[1]), Path(sys.argv[2]), sys.argv[3:]
+    seconds, ready = float(sys.argv[1]), Path(sys.argv[2])
     # The DDS threads (created with the node, inheriting its policy) one priority above
     # this spinning thread, which must not keep them from the sockets (node_harness.Ros).
     def become(priority):
@@ -43,14 +47,13 @@ def main():
     rclpy.init()
     node = rclpy.create_node('topic_dump')
     become(PRIORITY)
-    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100000,
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                      reliability=ReliabilityPolicy.RELIABLE)
-    # Serialized messages, deserialized at the end; the EventsExecutor: what a message
-    # costs the dump decides whether it keeps up below the graph (node_harness.Ros).
-    raw = {t: [] for t in topics}
-    for t in topics:
-        node.create_subscription(Float64, t, lambda m, t=t: raw[t].append(
-            (time.monotonic(), m)), qos, raw=True)
+    # Serialized messages, deserialized at the end (node_harness.Ros: what a message costs
+    # the dump decides whether it keeps up below the graph).
+    raw = []
+    node.create_subscription(Float64MultiArray, PERFORMANCE_TOPIC,
+                             lambda m: raw.append((time.monotonic(), m)), qos, raw=True)
     executor = EventsExecutor()
     executor.add_node(node)
     stop = []
@@ -63,8 +66,14 @@ def main():
     executor.shutdown()
     node.destroy_node()
     rclpy.try_shutdown()
-    json.dump({t: [(at, deserialize_message(m, Float64).data) for at, m in messages]
-               for t, messages in raw.items()}, sys.stdout)
+    width = len(PERFORMANCE_COLUMNS)
+    rows = []
+    for _, data in raw:
+        msg = deserialize_message(data, Float64MultiArray)
+        assert msg.layout.dim[1].label == ','.join(PERFORMANCE_COLUMNS), msg.layout.dim[1]
+        values = list(msg.data)
+        rows.extend(values[i:i + width] for i in range(0, len(values), width))
+    json.dump({'columns': list(PERFORMANCE_COLUMNS), 'rows': rows}, sys.stdout)
 
 
 if __name__ == '__main__':

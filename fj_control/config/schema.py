@@ -62,8 +62,9 @@ class LoopParams:
                           '(SingleThreadedExecutor); see docs/performance.md (the '
                           'recorder keeps its own single-threaded polling loop)',
                           choices=('events', 'single_threaded'), read_only=True)
-    telemetry_period: float = param(0.1, 'loop timing (~/loop_timing) is published in batches '
-                                    'this often, s', low=0.01, high=10.0, read_only=True)
+    telemetry_period: float = param(0.1, "loop timing (~/loop_timing) and the controller's "
+                                    'performance rows (~/performance) are published in '
+                                    'batches this often, s', low=0.01, high=10.0, read_only=True)
     diagnostics_period: float = param(1.0, 'status on /diagnostics is published this often, s',
                                       low=0.05, high=60.0, read_only=True)
     stamp_future_tolerance: float = param(0.05, 'free-running: a message stamped more than '

@@ -75,10 +75,17 @@ class ControllerShellParams(ManagedShellParams):
                                      'then held still at the point reached, s', low=0.0,
                                      high=60.0)
     min_error_subscribers: int = param(0, 'lockstep: the first step is answered only once '
-                                       'tracking_error has this many subscribers (a '
+                                       '~/performance has this many subscribers (a '
                                        'recorder or test that must have every error from '
                                        'step 0; the plant republishes the step meanwhile)',
                                        low=0, high=100)
+    telemetry: str = param('batched', "the per-step telemetry: batched (every step's error, "
+                           'bounds and torque as rows of ~/performance, one message per '
+                           'telemetry_period) or per_step (also tracking_error, '
+                           'performance_bound, transformed_error, widened_bound as '
+                           'std_msgs/Float64 every step, e.g. for rqt_plot: four messages per '
+                           'step, docs/performance.md)', choices=('batched', 'per_step'),
+                           read_only=True)
     fault_auto_reset: float = param(1.0, 'free-running: clear a latched fault by itself once '
                                     'every input has been fresh for this long and start '
                                     'again from the measured state, s; 0: only the ~/reset '

@@ -28,6 +28,8 @@ TRACKING_ERROR_TOPIC = 'tracking_error'
 PERFORMANCE_BOUND_TOPIC = 'performance_bound'
 TRANSFORMED_ERROR_TOPIC = 'transformed_error'
 WIDENED_BOUND_TOPIC = 'widened_bound'
+#: The controller's per-step telemetry in batches (its private ``~/performance``).
+PERFORMANCE_TOPIC = 'controller/performance'
 DIAGNOSTICS_TOPIC = '/diagnostics'
 CLOCK_TOPIC = '/clock'
 #: Default command topics of ros2_control drivers (absolute, as their controllers name them):
@@ -59,6 +61,17 @@ TIMING_COLUMNS = {
 #: Nodes that publish ``<node>/loop_timing`` (their private ``~/loop_timing``).
 TIMED_NODES = tuple(TIMING_COLUMNS)
 TIMING_COLUMNS_LOCKSTEP = ('time', 'period')
+
+#: Columns of the controller's performance batch, a row per step answered: ``stamp`` of the
+#: joint state answered (s; simulated time in lockstep), the tracking error ``error`` (rad,
+#: to the reference the law tracks: the blended one during a start-up blend), ``bound`` rho
+#: (rad), ``transformed_error`` epsilon1, ``widened_bound`` rho_w (rad) and ``torque``, the
+#: command sent for that step (N m).
+PERFORMANCE_COLUMNS = ('stamp', 'error', 'bound', 'transformed_error', 'widened_bound',
+                       'torque')
+#: The per-step Float64 copies of four of those columns (``telemetry: per_step`` only).
+PER_STEP_TOPICS = (TRACKING_ERROR_TOPIC, PERFORMANCE_BOUND_TOPIC, TRANSFORMED_ERROR_TOPIC,
+                   WIDENED_BOUND_TOPIC)
 
 
 @dataclass(frozen=True)
@@ -109,12 +122,22 @@ TOPICS: tuple[Topic, ...] = (
     Topic(DISTURBANCE_TRUE_TOPIC, JOINT_STATE, 'plant (simulation only)', (), 'N m',
           'name [link_joint, motor_joint]; effort [delta1, delta2], the true lumped '
           'disturbances of Eq.(2) (for the estimator metrics)'),
-    Topic(TRACKING_ERROR_TOPIC, FLOAT64, 'controller', (), 'rad', 'e = q - y_d'),
-    Topic(PERFORMANCE_BOUND_TOPIC, FLOAT64, 'controller', (), 'rad', 'rho(t), Eq.(20)'),
-    Topic(TRANSFORMED_ERROR_TOPIC, FLOAT64, 'controller', (), '1', 'epsilon1 of Eq.(25)'),
-    Topic(WIDENED_BOUND_TOPIC, FLOAT64, 'controller', (), 'rad',
-          'rho_w(t) >= rho(t): the bound the law keeps while a saturated command threatens '
-          'rho, equal to performance_bound otherwise (docs/hardware.md)'),
+    Topic(PERFORMANCE_TOPIC, FLOAT64_ARRAY, 'controller', (), 's, rad, 1, N m',
+          'per-step telemetry in batches every telemetry_period: rows = steps answered, '
+          f'columns {", ".join(PERFORMANCE_COLUMNS)} (dim[1].label lists them): the joint '
+          'state stamp, e = q - y_d (the blended reference during a start-up blend), '
+          'rho(t) of Eq.(20), epsilon1 of Eq.(25), rho_w >= rho (the bound the law keeps '
+          'while a saturated command threatens rho, docs/hardware.md), the torque sent'),
+    Topic(TRACKING_ERROR_TOPIC, FLOAT64, 'controller (telemetry per_step)', (), 'rad',
+          'e = q - y_d, every step (the performance batch has it too); not recorded by '
+          'default', recorded=False),
+    Topic(PERFORMANCE_BOUND_TOPIC, FLOAT64, 'controller (telemetry per_step)', (), 'rad',
+          'rho(t), Eq.(20); not recorded by default', recorded=False),
+    Topic(TRANSFORMED_ERROR_TOPIC, FLOAT64, 'controller (telemetry per_step)', (), '1',
+          'epsilon1 of Eq.(25); not recorded by default', recorded=False),
+    Topic(WIDENED_BOUND_TOPIC, FLOAT64, 'controller (telemetry per_step)', (), 'rad',
+          'rho_w(t) >= rho(t), equal to performance_bound while no saturation threatens '
+          'rho; not recorded by default', recorded=False),
     *(Topic(f'{node}/loop_timing', FLOAT64_ARRAY, node, (), 's',
             'loop telemetry in batches every telemetry_period: rows = periods, columns '
             f'{", ".join(TIMING_COLUMNS[node])} (dim[1].label lists them)')
@@ -144,6 +167,15 @@ def joint_state(ns: int, names: list[str], position: list[float], velocity: list
 def float64(value: float) -> dict:
     """std_msgs/Float64 as a plain mapping."""
     return {'data': value}
+
+
+def row_batch(rows: list[list[float]], columns: tuple[str, ...]) -> dict:
+    """std_msgs/Float64MultiArray of one telemetry batch (loop_timing, performance)."""
+    n, m = len(rows), len(columns)
+    return {'layout': {'dim': [{'label': 'sample', 'size': n, 'stride': n * m},
+                               {'label': ','.join(columns), 'size': m, 'stride': m}],
+                       'data_offset': 0},
+            'data': [float(v) for row in rows for v in row]}
 
 
 def clock(ns: int) -> dict:

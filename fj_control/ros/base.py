@@ -69,6 +69,10 @@ class FjNode(Node):
         group to its dataclass before and after.
         """
 
+    def telemetry_batches(self) -> list[Any]:
+        """Return the batched telemetry flushed at shutdown: the loop timing, and a subclass's."""
+        return [self.timing] if self.timing is not None else []
+
     def report(self) -> str | None:
         """Return the summary logged when the node ends (None: nothing to say)."""
         return None

@@ -3,8 +3,11 @@ Controller node: prescribed-performance backstepping (M1-M3) or the PD baseline 
 
 Subscribes ``joint_states``, ``reference`` and ``disturbance_estimate``; publishes the torque
 on its command outputs (``command_outputs``, :mod:`fj_control.ros.command_outputs`: by default
-``torque_command`` and ``torque_command_stamped``) and the telemetry ``tracking_error``,
-``performance_bound``, ``transformed_error`` (std_msgs/Float64). How samples become steps
+``torque_command`` and ``torque_command_stamped``) and its per-step telemetry in batches on
+``~/performance`` (error, bounds, torque of every step: one message per ``telemetry_period``
+instead of four per step, which cost the graph and the recorder a fifth of their CPU at 1 kHz;
+``telemetry: per_step`` adds the four std_msgs/Float64 topics ``tracking_error``,
+``performance_bound``, ``transformed_error``, ``widened_bound``). How samples become steps
 is one of two strategies, chosen by the ``lockstep`` parameter; the step itself
 (:meth:`ControllerNode.step`) is shared.
 
@@ -94,7 +97,7 @@ from fj_control.core.trajectories import shift_reference
 from fj_control.ros.base import ManagedNode
 from fj_control.ros.command_outputs import CommandOutputs
 from fj_control.ros.endpoints import PolledSubscription, publisher, subscription, Throttled
-from fj_control.ros.health import counters, ERROR, node_health, OK, WARN
+from fj_control.ros.health import counters, ERROR, node_health, OK, PerformanceBatches, WARN
 from fj_control.ros.messages import JointSample, JointStateParser
 from fj_control.ros.runtime import main as node_main
 
@@ -131,9 +134,11 @@ class ControllerNode(ManagedNode):
         # The torque in each message the drivers take (command_outputs).
         self.outputs = CommandOutputs(self, g['shell'], motor)
         self.limited = 0
+        self.performance = PerformanceBatches(self, loop.telemetry_period)
         self.telemetry = {name: publisher(self, Float64, name)
                           for name in (TRACKING_ERROR_TOPIC, PERFORMANCE_BOUND_TOPIC,
-                                       TRANSFORMED_ERROR_TOPIC, WIDENED_BOUND_TOPIC)}
+                                       TRANSFORMED_ERROR_TOPIC, WIDENED_BOUND_TOPIC)
+                          } if g['shell'].telemetry == 'per_step' else {}
         self.steps = 0
         self.repeated = 0
         self.ignored = 0
@@ -196,6 +201,7 @@ class ControllerNode(ManagedNode):
                                       'fault ends, activation restarts the controller')
             self.fault_reason = ''
         self.state = 'inactive'
+        self.performance.flush()  # the steps taken so far, not held until the next one
         self.controller.fault_reaction.release()
         self.mode.react()
 
@@ -265,18 +271,27 @@ class ControllerNode(ManagedNode):
         if not self.lockstep:
             self.timing.add(time.time() - joint_state.stamp_ns * 1e-9)
         ctl = self.controller
-        for name, value in ((TRACKING_ERROR_TOPIC, ctl.error),
-                            (PERFORMANCE_BOUND_TOPIC, ctl.bound),
-                            (TRANSFORMED_ERROR_TOPIC, ctl.transformed_error),
-                            (WIDENED_BOUND_TOPIC, ctl.widened_bound)):
-            if math.isfinite(value):
-                out = Float64()
-                out.data = value
-                self.telemetry[name].publish(out)
+        error, bound = ctl.error, ctl.bound
+        transformed, widened = ctl.transformed_error, ctl.widened_bound
+        self.performance.row(joint_state.stamp_ns * 1e-9, error, bound, transformed, widened,
+                             tau)
+        if self.telemetry:
+            for name, value in ((TRACKING_ERROR_TOPIC, error),
+                                (PERFORMANCE_BOUND_TOPIC, bound),
+                                (TRANSFORMED_ERROR_TOPIC, transformed),
+                                (WIDENED_BOUND_TOPIC, widened)):
+                if math.isfinite(value):
+                    out = Float64()
+                    out.data = value
+                    self.telemetry[name].publish(out)
         self.steps += 1
         if self._first_step is None:
             self._first_step = time.monotonic()
         return True
+
+    def telemetry_batches(self) -> list[Any]:
+        """Loop timing and the performance rows (flushed at shutdown)."""
+        return [*super().telemetry_batches(), self.performance]
 
     def publish_zero(self, stamp_ns: int | None = None) -> None:
         """Publish 0 N m (the fault reaction), stamped ``stamp_ns`` (None: the clock now)."""
@@ -425,8 +440,8 @@ class Lockstep:
         if len(entry) == len(INPUTS):
             if node.state == 'unconfigured':
                 return  # the step waits for the controller to be configured
-            if answered is None and node.telemetry[TRACKING_ERROR_TOPIC] \
-                    .get_subscription_count() < node.params.groups['shell'].min_error_subscribers:
+            if answered is None and node.performance.pub.get_subscription_count() \
+                    < node.params.groups['shell'].min_error_subscribers:
                 # A reader seen on its side may not yet be matched by this writer: a
                 # volatile writer gives it nothing sent before. The step waits; the plant
                 # sends it again.

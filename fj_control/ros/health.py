@@ -7,6 +7,8 @@ What every node reports about itself: loop timing (``~/loop_timing``) and ``/dia
   batch instead of one per period and column, so that the telemetry costs the nodes and the
   recorder about 1 % of the graph's messages. Recording a row is a few list appends; the
   batch is published from the period that fills it, without a timer of its own.
+- :class:`PerformanceBatches` does the same for the controller's per-step telemetry
+  (``~/performance``: error, bounds, torque of each step answered).
 - :class:`Diagnostics` publishes one ``diagnostic_msgs/DiagnosticStatus`` for its node on
   ``/diagnostics`` every ``diagnostics_period`` (a steady-clock timer: it reports in
   lockstep too, whatever the simulated clock does). The node supplies level, message and
@@ -29,7 +31,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from fj_control.config.topics import TIMING_COLUMNS, TIMING_COLUMNS_LOCKSTEP
+from fj_control.config.topics import PERFORMANCE_COLUMNS, TIMING_COLUMNS, TIMING_COLUMNS_LOCKSTEP
 from fj_control.core.loop_metrics import loop_timing_statistics
 from fj_control.ros.endpoints import OVERRIDES
 
@@ -64,7 +66,68 @@ def window_stats(rows: np.ndarray, columns: Sequence[str], nominal_period: float
     return out
 
 
-class LoopTiming:
+class RowBatches:
+    """
+    Rows of telemetry published in batches as ``std_msgs/Float64MultiArray`` on ``topic``.
+
+    dim[0] is ``sample`` (the rows), dim[1] the columns, its label the column names joined
+    by commas. A batch goes out from the call that finds ``period`` s (steady clock) passed
+    since the last one, without a timer of its own; :meth:`flush` sends the rest.
+    """
+
+    def __init__(self, node: Node, topic: str, columns: Sequence[str], period: float):
+        self.columns = tuple(columns)
+        self.width = len(self.columns)
+        self.publish_period = period
+        self.pub = node.create_publisher(Float64MultiArray, topic, _qos(10),
+                                         qos_overriding_options=OVERRIDES)
+        self._data: list[float] = []
+        self._last_publish = time.monotonic()
+        self.batches = 0
+
+    def _due(self, now: float) -> bool:
+        return now - self._last_publish >= self.publish_period and bool(self._data)
+
+    def _publish(self, now: float) -> list[float]:
+        """Publish the complete rows; return them."""
+        data = self._data
+        rows = len(data) // self.width
+        complete = data[:rows * self.width]
+        msg = Float64MultiArray()
+        msg.layout.dim = [
+            MultiArrayDimension(label='sample', size=rows, stride=rows * self.width),
+            MultiArrayDimension(label=','.join(self.columns), size=self.width,
+                                stride=self.width)]
+        msg.data = complete
+        self.pub.publish(msg)
+        self.batches += 1
+        self._data = data[rows * self.width:]
+        self._last_publish = now
+        return complete
+
+    def flush(self) -> bool:
+        """Publish the rows not yet published (at shutdown); return whether there were any."""
+        if len(self._data) < self.width:
+            return False
+        self._publish(time.monotonic())
+        return True
+
+
+class PerformanceBatches(RowBatches):
+    """The controller's per-step telemetry (:data:`PERFORMANCE_COLUMNS`) on ``~/performance``."""
+
+    def __init__(self, node: Node, period: float):
+        super().__init__(node, '~/performance', PERFORMANCE_COLUMNS, period)
+
+    def row(self, *values: float) -> None:
+        """Append one step's row (the columns in order)."""
+        now = time.monotonic()
+        if self._due(now):
+            self._publish(now)
+        self._data.extend(values)
+
+
+class LoopTiming(RowBatches):
     """
     Rows of loop telemetry, published in batches on ``~/loop_timing``.
 
@@ -76,17 +139,12 @@ class LoopTiming:
 
     def __init__(self, node: Node, node_name: str, lockstep: bool, period: float,
                  nominal_period: float):
-        self.columns = TIMING_COLUMNS_LOCKSTEP if lockstep else TIMING_COLUMNS[node_name]
-        self.width = len(self.columns)
+        super().__init__(node, '~/loop_timing',
+                         TIMING_COLUMNS_LOCKSTEP if lockstep else TIMING_COLUMNS[node_name],
+                         period)
         self.nominal_period = nominal_period
-        self.publish_period = period
-        self.pub = node.create_publisher(Float64MultiArray, '~/loop_timing', _qos(10),
-                                         qos_overriding_options=OVERRIDES)
-        self._data: list[float] = []
         self._window: list[float] = []
         self._last_mark: float | None = None
-        self._last_publish = time.monotonic()
-        self.batches = 0
 
     def mark(self) -> float:
         """Start a row: ``time`` (system clock, s) and ``period``; return the steady time."""
@@ -96,7 +154,7 @@ class LoopTiming:
             # The previous row was not completed (its work was abandoned): pad it so that
             # rows stay aligned; NaN marks the missing measurement.
             data.extend([float('nan')] * (self.width - len(data) % self.width))
-        if now - self._last_publish >= self.publish_period and data:
+        if self._due(now):
             self._publish(now)
             data = self._data
         last = self._last_mark
@@ -109,28 +167,10 @@ class LoopTiming:
         """Append the rest of the current row (input age, latency)."""
         self._data.extend(values)
 
-    def _publish(self, now: float) -> None:
-        data = self._data
-        rows = len(data) // self.width
-        complete = data[:rows * self.width]
-        msg = Float64MultiArray()
-        msg.layout.dim = [
-            MultiArrayDimension(label='sample', size=rows, stride=rows * self.width),
-            MultiArrayDimension(label=','.join(self.columns), size=self.width,
-                                stride=self.width)]
-        msg.data = complete
-        self.pub.publish(msg)
-        self.batches += 1
+    def _publish(self, now: float) -> list[float]:
+        complete = super()._publish(now)
         self._window.extend(complete)
-        self._data = data[rows * self.width:]
-        self._last_publish = now
-
-    def flush(self) -> bool:
-        """Publish the rows not yet published (at shutdown); return whether there were any."""
-        if len(self._data) < self.width:
-            return False
-        self._publish(time.monotonic())
-        return True
+        return complete
 
     def window(self) -> np.ndarray:
         """Rows published since the last call, as an ``(n, width)`` array."""

@@ -216,8 +216,8 @@ def spin_nodes(node_classes: Sequence[type], argv: Sequence[str],
         pass
     finally:
         faulthandler.dump_traceback_later(SHUTDOWN_TIMEOUT_S, exit=True)
-        flushed = [rclpy.ok() and n.timing.flush() for n in nodes
-                   if isinstance(n, FjNode) and n.timing is not None]
+        flushed = [rclpy.ok() and batches.flush() for n in nodes if isinstance(n, FjNode)
+                   for batches in n.telemetry_batches()]
         if any(flushed):
             time.sleep(FLUSH_WAIT_S)  # let DDS deliver the last batches before the writers go
         if executor is not None:

@@ -4,10 +4,10 @@ Write an offline run as a bag with the node graph's topics, types and encoding.
 Each control period k produces what the nodes would publish for that step, stamped with the
 simulated time t_k (log time = publish time = t_k: an offline run has no transport delay):
 ``/joint_states``, ``/reference``, ``/disturbance_estimate``, ``/disturbance_true``,
-``/torque_command``, ``/tracking_error``, ``/performance_bound``, ``/transformed_error``,
-``/widened_bound``
-and ``/clock`` (absolute, as ``ros2 bag record`` names the topics of a root-namespace
-graph). So ``fj-analyze`` reads a simulated run exactly as a recorded one.
+``/torque_command`` and ``/clock`` (absolute, as ``ros2 bag record`` names the topics of a
+root-namespace graph), and the controller's ``/controller/performance`` rows in batches of
+``telemetry_period`` (:meth:`SimulationBag.finish` writes the last one). So ``fj-analyze``
+reads a simulated run exactly as a recorded one.
 
 There is no loop telemetry offline: no ``<node>/loop_timing`` and no ``/diagnostics`` (an
 offline step has no wall-clock period, input age or latency to measure); the analyser says
@@ -24,7 +24,18 @@ from typing import Any
 from fj_control import __version__
 from fj_control.bag import BagWriter
 from fj_control.config.schema import to_ros_parameters
-from fj_control.config.topics import CLOCK, clock, FLOAT64, float64, JOINT_STATE, joint_state
+from fj_control.config.topics import (
+    CLOCK,
+    clock,
+    FLOAT64,
+    float64,
+    FLOAT64_ARRAY,
+    JOINT_STATE,
+    joint_state,
+    PERFORMANCE_COLUMNS,
+    PERFORMANCE_TOPIC,
+    row_batch,
+)
 
 
 class SimulationBag:
@@ -40,11 +51,13 @@ class SimulationBag:
         for name, type_name in (('joint_states', JOINT_STATE), ('reference', JOINT_STATE),
                                 ('disturbance_estimate', JOINT_STATE),
                                 ('disturbance_true', JOINT_STATE),
-                                ('torque_command', FLOAT64), ('tracking_error', FLOAT64),
-                                ('performance_bound', FLOAT64),
-                                ('transformed_error', FLOAT64), ('widened_bound', FLOAT64),
+                                ('torque_command', FLOAT64), (PERFORMANCE_TOPIC, FLOAT64_ARRAY),
                                 ('/clock', CLOCK)):
             writer.add_topic(self.topic(name), type_name)
+        # The controller node's batches: a message every telemetry_period of steps.
+        self.batch_steps = max(1, round(loop.telemetry_period * 1e9 / dt_ns))
+        self._rows: list[list[float]] = []
+        self._last_ns = 0
         # The bag describes itself: parameters of every node, params files, version, mode.
         writer.add_metadata('fj', {'package_version': __version__, 'clock_mode': 'offline',
                                    'source': 'fj-simulate',
@@ -84,8 +97,17 @@ class SimulationBag:
         w.write_message('/torque_command', float64(s['torque_command']), ns, ns)
         # What the controller node publishes: its error, to the reference it tracks (the
         # blended reference: y_d once the blend is over).
-        w.write_message('/tracking_error',
-                        float64(s['measured_link_angle'] - s['blended_reference']), ns, ns)
-        w.write_message('/performance_bound', float64(s['bound']), ns, ns)
-        w.write_message('/transformed_error', float64(s['transformed_error']), ns, ns)
-        w.write_message('/widened_bound', float64(s['widened_bound']), ns, ns)
+        self._rows.append([ns * 1e-9, s['measured_link_angle'] - s['blended_reference'],
+                           s['bound'], s['transformed_error'], s['widened_bound'],
+                           s['torque_command']])
+        self._last_ns = ns
+        if len(self._rows) >= self.batch_steps:
+            self.finish()
+
+    def finish(self) -> None:
+        """Write the performance rows not yet written (call once the run has ended)."""
+        if self._rows:
+            self.writer.write_message(self.topic(PERFORMANCE_TOPIC),
+                                      row_batch(self._rows, PERFORMANCE_COLUMNS),
+                                      self._last_ns, self._last_ns)
+            self._rows = []

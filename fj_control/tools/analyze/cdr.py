@@ -324,7 +324,7 @@ def _multiarray_layout(data: bytes, topic: str) -> tuple[str, int, int, int, int
     if start + 8 * count > len(data):
         raise DecodeError(f'topic {topic!r}: a Float64MultiArray is cut short')
     if len(dims) != 2:
-        raise DecodeError(f'topic {topic!r}: a loop_timing batch has {len(dims)} dimensions, '
+        raise DecodeError(f'topic {topic!r}: a telemetry batch has {len(dims)} dimensions, '
                           'not 2 (sample, columns)')
     return dims[1][0], dims[0][1], dims[1][1], start, count
 

@@ -1,21 +1,25 @@
 """
 One bag's analysis: the run metrics, the prescribed-performance check, effort, loop health.
 
-Time base (the same for every figure and metric of a bag): t = log time (the recorder's
-receive time) minus the log time of the first ``tracking_error`` message, i.e. t = 0 at the
-controller's first output. ``tracking_error``, ``performance_bound`` and ``torque_command``
-are published together every period; each ``tracking_error`` sample is paired with the
-``performance_bound`` and ``torque_command`` messages nearest to it in log time, within half a
-control period (unpaired samples are left out and counted). In a lockstep bag the log time is
-the ``/clock`` in force when the recorder received the message, which can be a step off
-either way, so there the k-th messages of the three topics are paired (when their counts
-agree) and, when ``/clock`` has one evenly spaced step per sample, t is the step grid.
+Time base (the same for every figure and metric of a bag). The controller's steps come from
+its ``controller/performance`` batches: a row per step answered, with the stamp of the joint
+state it answered, its error, bounds and torque, so nothing needs pairing; t = stamp minus
+the first row's stamp (t = 0 at the joint state of the controller's first output), and the
+other topics' samples are placed at their log time (the recorder's receive time; a simulated
+bag's step time) minus that stamp. A bag without the batches (``telemetry: per_step``
+recordings, and recordings older than the batches) gives the steps by ``tracking_error``,
+``performance_bound`` and ``torque_command``, published together every period: t = log time
+minus the log time of the first ``tracking_error``; each ``tracking_error`` sample is paired
+with the ``performance_bound`` and ``torque_command`` messages nearest to it in log time,
+within half a control period (unpaired samples are left out and counted). In a lockstep bag
+the log time is the ``/clock`` in force when the recorder received the message, which can be
+a step off either way, so there the k-th messages of the three topics are paired (when their
+counts agree) and, when ``/clock`` has one evenly spaced step per sample, t is the step grid.
 ``Float64`` has no header, so log time (or order) is all these three share. The estimator
 errors pair ``disturbance_estimate`` with ``disturbance_true`` by header stamp (both carry
-the stamp of the joint state they belong to), on t = stamp minus the stamp of the last
-joint state logged at or before the first ``tracking_error``. A simulated bag
-(``fj-simulate --bag``) logs every message at its step time t_k, so its t is the
-simulator's.
+the stamp of the joint state they belong to), on t = stamp minus the stamp of the joint
+state of the controller's first output. A simulated bag (``fj-simulate --bag``) logs every
+message at its step time t_k, so its t is the simulator's.
 
 Parameters come from the bag's ``parameters/controller`` metadata record (written by
 ``fj-simulate``; the recorder writes ``parameters/<namespace>/controller``, see
@@ -36,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from fj_control.bag import BagSummary, open_bag
-from fj_control.config.topics import TIMED_NODES, TOPICS
+from fj_control.config.topics import PERFORMANCE_COLUMNS, PERFORMANCE_TOPIC, TIMED_NODES, TOPICS
 from fj_control.core.loop_metrics import loop_timing_statistics
 from fj_control.core.metrics import (
     compute_metrics,
@@ -58,12 +62,17 @@ from fj_control.tools.analyze.cdr import (
 )
 from fj_control.tools.analyze.load import RawTopic, read_topics
 
+#: The per-step topics a bag without performance batches needs (telemetry per_step, older
+#: recordings); ``torque_command`` is needed for the latency either way.
 REQUIRED = ('tracking_error', 'performance_bound', 'torque_command')
-SIGNAL_TOPICS = REQUIRED + ('widened_bound', 'joint_states', 'reference',
-                            'disturbance_estimate', 'disturbance_true')
+SIGNAL_TOPICS = (PERFORMANCE_TOPIC,) + REQUIRED + ('widened_bound', 'joint_states',
+                                                   'reference', 'disturbance_estimate',
+                                                   'disturbance_true')
 TIMING_TOPICS = tuple(f'{node}/loop_timing' for node in TIMED_NODES)
 DIAGNOSTICS_TOPIC = '/diagnostics'
 TELEMETRY_TOPICS = TIMING_TOPICS + (DIAGNOSTICS_TOPIC,)
+#: Topics that do not carry a message per control period.
+BATCHED_TOPICS = TELEMETRY_TOPICS + (PERFORMANCE_TOPIC,)
 OFFLINE = 'no loop telemetry offline (fj-simulate)'
 OPTIONAL = {'disturbance_true': 'published by the simulated plant only',
             '/clock': 'published in lockstep runs only',
@@ -73,6 +82,10 @@ KEY_COUNTERS = ('rate_hz', 'period_p99_ms', 'input_age_p99_ms', 'fault')
 DEFAULT_SETTLING_TIME = 0.5
 DEFAULT_JOINTS = ('fj_link', 'fj_motor')
 CONTROLLER_RECORD = 'parameters/controller'
+TIME_BASE_BATCHED = ('t = joint-state stamp of each controller/performance row minus the '
+                     "first row's; other topics at log time minus that stamp; estimator "
+                     'errors on disturbance_estimate and disturbance_true paired by header '
+                     'stamp')
 TIME_BASE = ('t = log time minus the log time of the first tracking_error message; '
              'tracking_error, performance_bound and torque_command paired by nearest log time '
              '(within half a control period; lockstep: by order, t on the step grid); '
@@ -352,7 +365,7 @@ def analyze_bag(path: Path | str, *, label: str | None = None, namespace: str | 
         'end_ns': summary.end_ns,
         'message_count': summary.message_count,
         'topics': {n: topics[n] for n in SIGNAL_TOPICS if n in topics},
-        'time_base': TIME_BASE,
+        'time_base': results.pop('time_base'),
         'settings': {k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.items()},
         **results,
         'notes': notes,
@@ -361,33 +374,168 @@ def analyze_bag(path: Path | str, *, label: str | None = None, namespace: str | 
 
 
 def _check_required(path: Path, summary: BagSummary, topics: Mapping[str, str]) -> None:
-    missing = [n for n in REQUIRED
-               if n not in topics or summary.topics[topics[n]].message_count == 0]
+    def has(name: str) -> bool:
+        return name in topics and summary.topics[topics[name]].message_count > 0
+
+    if has(PERFORMANCE_TOPIC) and has('torque_command'):
+        return
+    need = ('torque_command',) if has(PERFORMANCE_TOPIC) else REQUIRED
+    missing = [n for n in need if not has(n)]
     if missing:
         have = ', '.join(sorted(summary.topics)) or 'none'
+        steps = '' if has(PERFORMANCE_TOPIC) else f'{PERFORMANCE_TOPIC} or '
         raise MissingTopicsError(
-            f'{path} lacks the topic{"s" if len(missing) > 1 else ""} {", ".join(missing)} '
-            f'(or has no messages on {"them" if len(missing) > 1 else "it"}), needed for the '
-            f'metrics; its topics: {have}')
+            f'{path} lacks {steps}the topic{"s" if len(missing) > 1 else ""} '
+            f'{", ".join(missing)} (or has no messages on '
+            f'{"them" if len(missing) > 1 else "it"}), needed for the metrics; its topics: '
+            f'{have}')
 
 
 def _analyze(raw: Mapping[str, RawTopic], topics: Mapping[str, str], summary: BagSummary,
              settings: dict[str, Any], notes: list[str], clock_mode: str | None = None
              ) -> tuple[dict[str, Any], dict[str, Any]]:
+    perf = topics.get(PERFORMANCE_TOPIC)
+    if perf is not None and raw[perf].count:
+        steps = _batched_steps(raw[perf], settings, notes)
+    else:
+        steps = _per_step_steps(raw, topics, settings, notes, clock_mode)
+    time, error, bound, torque = steps.time, steps.error, steps.bound, steps.torque
+    t0 = steps.t0
+    rate = settings['rate_hz']
+    period_ns = int(round(1e9 / rate))
+    t1 = settings['settling_time']
+    metrics = compute_metrics(time, error, bound, torque, t1)
+
+    series: dict[str, Any] = {'time': time, 'error': error, 'bound': bound, 'torque': torque,
+                              'settling_time': t1, 'torque_limit': settings['torque_limit']}
+    link, motor = settings['joints']
+    states: JointStates | None = None
+    if 'joint_states' in topics and raw[topics['joint_states']].count:
+        js_raw = raw[topics['joint_states']]
+        states = decode_joint_states(js_raw, (link, motor))
+        if states.positional:
+            notes.append(f'joint_states names neither {link} nor {motor}: columns 0 and 1 '
+                         'taken as link and motor')
+        series.update(state_time=_seconds(js_raw.log_ns, t0),
+                      link_position=states.position[:, 0],
+                      motor_position=states.position[:, 1])
+    else:
+        notes.append('no joint_states: no y, theta plots and no state-to-command latency')
+    if 'reference' in topics and raw[topics['reference']].count:
+        ref_raw = raw[topics['reference']]
+        reference = decode_joint_states(ref_raw, (link,))
+        series.update(reference_time=_seconds(ref_raw.log_ns, t0),
+                      reference=reference.position[:, 0])
+    else:
+        notes.append('no reference: no y_d plot')
+    metrics.update(_estimator(raw, topics, states, steps, t1, (link, motor), series, notes))
+
+    results: dict[str, Any] = {'metrics': metrics, 'time_base': steps.time_base}
+    outside = ~(np.abs(error) < bound)
+    margin = bound - np.abs(error)
+    hold = hold_durations(time)
+    results['prescribed_performance'] = {
+        'bound_held': metrics['bound_held'],
+        'first_bound_exit_time': metrics['first_bound_exit_time'],
+        'min_bound_margin': metrics['min_bound_margin'],
+        'min_bound_margin_time': float(time[int(np.nanargmin(margin))])
+        if np.isfinite(margin).any() else None,
+        'bound_violation_samples': metrics['bound_violation_samples'],
+        'bound_violation_time': float(np.sum(hold[outside])),
+        'samples': int(time.size),
+        'unpaired_samples': steps.unpaired,
+        'final_bound': float(bound[-1]),
+    }
+    results['effort'] = {'max_abs_torque': metrics['max_abs_torque'],
+                         'rms_torque': metrics['rms_torque'],
+                         **saturation_metrics(time, torque, settings['torque_limit'])}
+    if steps.widened is not None:
+        results['widening'] = widening_metrics(time, error, bound, steps.widened)
+        series['widened_bound'] = steps.widened
+    health, timing = _loop_health(raw, topics, summary, period_ns, rate)
+    results['loop_health'] = health
+    series.update(timing)
+    return _clean(results), series
+
+
+@dataclass(frozen=True)
+class _Steps:
+    """The controller's steps of a bag, on the bag's time base (t = 0 at its first output)."""
+
+    t0: int  # ns: log time (per-step topics) or joint-state stamp (batches) of t = 0
+    time: np.ndarray
+    error: np.ndarray
+    bound: np.ndarray
+    torque: np.ndarray
+    widened: np.ndarray | None
+    unpaired: int
+    #: Stamp of the joint state the first output answered, when the bag says (batches).
+    first_stamp_ns: int | None = None
+    time_base: str = TIME_BASE
+
+
+def _control_period_ns(settings: dict[str, Any], times_ns: np.ndarray, source: str,
+                       notes: list[str]) -> int:
+    """Return the control period in ns: the bag's rate_hz, else ``times_ns``'s median step."""
+    rate = settings['rate_hz']
+    if rate is None or not rate > 0:
+        median = float(np.median(np.diff(times_ns))) if times_ns.size > 1 else 1e6
+        rate = 1e9 / median if median > 0 else 1000.0
+        settings['rate_hz'], settings['rate_source'] = rate, f'median {source} period'
+        notes.append(f'control rate not in the bag: {rate:.6g} Hz from the median '
+                     f'{source} period')
+    return int(round(1e9 / rate))
+
+
+def _batched_steps(raw: RawTopic, settings: dict[str, Any], notes: list[str]) -> _Steps:
+    """Read the steps from the controller's performance batches (a row per step, stamped)."""
+    batches = decode_timing(raw)
+    missing = [c for c in PERFORMANCE_COLUMNS if c not in batches.columns]
+    if missing:
+        raise AnalysisError(f'{raw.name}: the performance rows lack the column'
+                            f'{"s" if len(missing) > 1 else ""} {", ".join(missing)} (columns: '
+                            f'{", ".join(batches.columns) or "none"})')
+    if batches.skipped:
+        notes.append(f'{raw.name}: {batches.skipped} batches with other columns or '
+                     'inconsistent sizes left out')
+    stamp = batches.column('stamp')
+    error, bound = batches.column('error'), batches.column('bound')
+    ok = np.isfinite(stamp) & np.isfinite(error) & np.isfinite(bound)
+    if not ok.any():
+        raise AnalysisError(f'{raw.name}: no row has a finite stamp, error and bound')
+    if not ok.all():
+        notes.append(f'{int(np.count_nonzero(~ok))} performance rows without a finite error '
+                     'or bound were left out')
+    stamp_ns = np.round(stamp[ok] * 1e9).astype(np.int64)
+    _control_period_ns(settings, stamp_ns, 'performance row', notes)
+    t0 = int(stamp_ns[0])
+    bound = bound[ok]
+    widened = batches.column('widened_bound')[ok]
+    return _Steps(t0=t0, time=_seconds(stamp_ns, t0), error=error[ok], bound=bound,
+                  torque=batches.column('torque')[ok],
+                  widened=np.where(np.isfinite(widened), widened, bound),
+                  unpaired=int(np.count_nonzero(~ok)), first_stamp_ns=t0,
+                  time_base=TIME_BASE_BATCHED)
+
+
+def _per_step_steps(raw: Mapping[str, RawTopic], topics: Mapping[str, str],
+                    settings: dict[str, Any], notes: list[str], clock_mode: str | None
+                    ) -> _Steps:
+    """
+    Read the steps from the per-step Float64 topics (``telemetry: per_step``, old bags).
+
+    tracking_error, performance_bound and torque_command, one sample each per controller
+    period, paired by nearest log time within half a period (lockstep: by order).
+    """
+    missing = [n for n in REQUIRED if n not in topics or not raw[topics[n]].count]
+    if missing:
+        raise MissingTopicsError(f'no {PERFORMANCE_TOPIC} rows and no {", ".join(missing)}: '
+                                 'no controller steps to analyse')
     te_raw = raw[topics['tracking_error']]
     rho_raw = raw[topics['performance_bound']]
     tau_raw = raw[topics['torque_command']]
-    rate = settings['rate_hz']
-    if rate is None or not rate > 0:
-        median = float(np.median(np.diff(te_raw.log_ns))) if te_raw.count > 1 else 1e6
-        rate = 1e9 / median if median > 0 else 1000.0
-        settings['rate_hz'], settings['rate_source'] = rate, 'median tracking_error period'
-        notes.append(f'control rate not in the bag: {rate:.6g} Hz from the median '
-                     'tracking_error period')
-    period_ns = int(round(1e9 / rate))
+    period_ns = _control_period_ns(settings, te_raw.log_ns, 'tracking_error', notes)
     t0 = int(te_raw.log_ns[0])
-
-    # tracking_error, performance_bound, torque_command: one sample per controller period.
     error = decode_float64(te_raw)
     n = te_raw.count
     on_grid = False
@@ -419,74 +567,23 @@ def _analyze(raw: Mapping[str, RawTopic], topics: Mapping[str, str], summary: Ba
                      if n == rho_raw.count == tau_raw.count else
                      'lockstep: tracking_error, performance_bound and torque_command counts '
                      'differ; paired by nearest log time')
-    error = error[paired]
     bound = decode_float64(rho_raw)[i_rho[paired]]
-    torque = decode_float64(tau_raw)[i_tau[paired]]
-    t1 = settings['settling_time']
-    metrics = compute_metrics(time, error, bound, torque, t1)
-
-    series: dict[str, Any] = {'time': time, 'error': error, 'bound': bound, 'torque': torque,
-                              'settling_time': t1, 'torque_limit': settings['torque_limit']}
-    link, motor = settings['joints']
-    states: JointStates | None = None
-    if 'joint_states' in topics and raw[topics['joint_states']].count:
-        js_raw = raw[topics['joint_states']]
-        states = decode_joint_states(js_raw, (link, motor))
-        if states.positional:
-            notes.append(f'joint_states names neither {link} nor {motor}: columns 0 and 1 '
-                         'taken as link and motor')
-        series.update(state_time=_seconds(js_raw.log_ns, t0),
-                      link_position=states.position[:, 0],
-                      motor_position=states.position[:, 1])
-    else:
-        notes.append('no joint_states: no y, theta plots and no state-to-command latency')
-    if 'reference' in topics and raw[topics['reference']].count:
-        ref_raw = raw[topics['reference']]
-        reference = decode_joint_states(ref_raw, (link,))
-        series.update(reference_time=_seconds(ref_raw.log_ns, t0),
-                      reference=reference.position[:, 0])
-    else:
-        notes.append('no reference: no y_d plot')
-    metrics.update(_estimator(raw, topics, states, te_raw, t0, t1, (link, motor), series,
-                              notes))
-
-    results: dict[str, Any] = {'metrics': metrics}
-    outside = ~(np.abs(error) < bound)
-    margin = bound - np.abs(error)
-    hold = hold_durations(time)
-    results['prescribed_performance'] = {
-        'bound_held': metrics['bound_held'],
-        'first_bound_exit_time': metrics['first_bound_exit_time'],
-        'min_bound_margin': metrics['min_bound_margin'],
-        'min_bound_margin_time': float(time[int(np.nanargmin(margin))])
-        if np.isfinite(margin).any() else None,
-        'bound_violation_samples': metrics['bound_violation_samples'],
-        'bound_violation_time': float(np.sum(hold[outside])),
-        'samples': int(time.size),
-        'unpaired_samples': int(np.count_nonzero(~paired)),
-        'final_bound': float(bound[-1]),
-    }
-    results['effort'] = {'max_abs_torque': metrics['max_abs_torque'],
-                         'rms_torque': metrics['rms_torque'],
-                         **saturation_metrics(time, torque, settings['torque_limit'])}
+    widened = None
     if 'widened_bound' in topics and raw[topics['widened_bound']].count:
         # The saturation-aware bound (core.saturation), published with tracking_error.
         w_raw = raw[topics['widened_bound']]
         i_w = match_nearest(te_raw.log_ns[paired], w_raw.log_ns, period_ns // 2)
-        ok = i_w >= 0
-        widened = np.where(ok, decode_float64(w_raw)[np.maximum(i_w, 0)], bound)
-        results['widening'] = widening_metrics(time, error, bound, widened)
-        series['widened_bound'] = widened
-    health, timing = _loop_health(raw, topics, summary, period_ns, rate)
-    results['loop_health'] = health
-    series.update(timing)
-    return _clean(results), series
+        widened = np.where(i_w >= 0, decode_float64(w_raw)[np.maximum(i_w, 0)], bound)
+    return _Steps(t0=t0, time=time, error=error[paired], bound=bound,
+                  torque=decode_float64(tau_raw)[i_tau[paired]], widened=widened,
+                  unpaired=int(np.count_nonzero(~paired)))
 
 
 def _estimator(raw: Mapping[str, RawTopic], topics: Mapping[str, str],
-               states: JointStates | None, te_raw: RawTopic, t0: int, t1: float,
+               states: JointStates | None, steps: _Steps, t1: float,
                joints: tuple[str, str], series: dict[str, Any], notes: list[str]
                ) -> dict[str, Any]:
+    t0 = steps.t0
     if 'disturbance_estimate' not in topics or not raw[topics['disturbance_estimate']].count:
         notes.append('no disturbance_estimate: no estimator plot or errors')
         return {}
@@ -512,9 +609,11 @@ def _estimator(raw: Mapping[str, RawTopic], topics: Mapping[str, str],
                      'with the same stamp')
     # Stamp of the state the controller's first output was computed from: t = 0.
     origin = int(estimate.stamp_ns.min())
-    if states is not None and states.stamp_ns.size:
+    if steps.first_stamp_ns is not None:
+        origin = steps.first_stamp_ns
+    elif states is not None and states.stamp_ns.size:
         js_log = raw[topics['joint_states']].log_ns
-        k = int(np.searchsorted(js_log, te_raw.log_ns[0], side='right')) - 1
+        k = int(np.searchsorted(js_log, t0, side='right')) - 1
         origin = int(states.stamp_ns[max(k, 0)])
     time = _seconds(common, origin)
     return estimator_metrics(time, (truth.effort[i_true, 0], truth.effort[i_true, 1]),
@@ -528,10 +627,12 @@ def _loop_health(raw: Mapping[str, RawTopic], topics: Mapping[str, str],
     per_topic: dict[str, Any] = {}
     for name, topic in raw.items():
         role = contract.get(name)
-        stats = interval_statistics(topic.log_ns, period_ns if role else None)
+        # Batches and status reports come at their own rates: no per-period expectation.
+        per_period = role is not None and role not in BATCHED_TOPICS
+        stats = interval_statistics(topic.log_ns, period_ns if per_period else None)
         stats['type'] = topic.type_name
         stats['contract_topic'] = role
-        if role:
+        if per_period:
             stats['expected'] = expected_message_count(summary.start_ns, summary.end_ns,
                                                        period_ns)
             stats['missing'] = max(stats['expected'] - stats['count'], 0)

@@ -217,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
         with BagWriter(bag_dir) as writer:
             recorder = SimulationBag(writer, groups, loop.dt_ns, args.params, args.param)
             result['run'] = loop.run(args.duration, progress=progress, on_step=recorder)
+            recorder.finish()
 
     try:
         if args.bag is None:
