@@ -23,11 +23,13 @@ from fj_control.config.topics import (
     FLOAT64,
     float64,
     FLOAT64_ARRAY,
+    PERFORMANCE_COLUMNS,
+    row_batch,
     TIMING_COLUMNS,
 )
 from fj_control.core.loop_metrics import distribution, late_periods, loop_timing_statistics
 from fj_control.core.metrics import compute_metrics
-from fj_control.tools.analyze import analyze_bag, write_outputs
+from fj_control.tools.analyze import AnalysisError, analyze_bag, write_outputs
 from fj_control.tools.analyze.cdr import decode_timing
 from fj_control.tools.analyze.load import RawTopic
 
@@ -211,3 +213,82 @@ def test_lockstep_bag_pairs_by_order_on_the_step_grid(tmp_path):
     for key in ('max_abs_error_after_T1', 'rms_error_after_T1', 'iae', 'bound_violation_samples',
                 'first_bound_exit_time', 'rms_torque'):
         assert r['metrics'][key] == pytest.approx(want[key], rel=1e-12), key
+
+
+# -- the controller's performance rows ------------------------------------------------------
+
+def _control_signals(n):
+    t = np.arange(n) * PERIOD
+    error = 0.03 * np.exp(-4 * t) * np.cos(9 * t)
+    bound = 0.02 + 0.98 * np.exp(-6 * t)
+    widened = bound + np.where((t > 0.4) & (t < 0.45), 0.01, 0.0)
+    torque = 120.0 * np.sin(5 * t)  # clamped by no one: the metrics only count it
+    return t, error, bound, widened, torque
+
+
+def _performance_bag(path, n, batch, columns=PERFORMANCE_COLUMNS):
+    """Write a bag whose steps are controller/performance rows, ``batch`` rows a message."""
+    t, error, bound, widened, torque = _control_signals(n)
+    stamps = T0 + np.arange(n) * 1_000_000
+    table = np.column_stack([stamps * 1e-9, error, bound, 0.5 * error / bound, widened,
+                             torque])[:, [PERFORMANCE_COLUMNS.index(c) for c in columns]]
+    with BagWriter(path) as writer:
+        writer.add_metadata('fj', {'clock_mode': 'wall', 'source': 'test'})
+        writer.add_metadata('parameters/controller', {'rate_hz': '1000.0'})
+        writer.add_topic('/controller/performance', FLOAT64_ARRAY)
+        writer.add_topic('/torque_command', FLOAT64)
+        for k in range(n):  # the command arrives 0.3 ms after its joint state
+            writer.write_message('/torque_command', float64(torque[k]),
+                                 int(stamps[k]) + 300_000)
+        for k in range(0, n, batch):
+            rows = table[k:k + batch]
+            writer.write_message('/controller/performance', row_batch(rows.tolist(), columns),
+                                 int(stamps[min(k + batch, n) - 1]) + 500_000)
+
+
+def _per_step_bag(path, n):
+    """Write the same steps as Float64 topics (telemetry per_step), logged 0.1-0.3 ms late."""
+    t, error, bound, widened, torque = _control_signals(n)
+    grid = T0 + np.arange(n) * 1_000_000
+    with BagWriter(path) as writer:
+        writer.add_metadata('fj', {'clock_mode': 'wall', 'source': 'test'})
+        writer.add_metadata('parameters/controller', {'rate_hz': '1000.0'})
+        writer.add_topic('/widened_bound', FLOAT64)
+        _write_control_topics(writer, n, (grid + 100_000, grid + 200_000, grid + 300_000),
+                              error, bound, torque)
+        for k in range(n):
+            writer.write_message('/widened_bound', float64(widened[k]), int(grid[k]) + 150_000)
+
+
+def test_performance_rows_and_per_step_topics_give_the_same_analysis(tmp_path):
+    n = 1500
+    _performance_bag(tmp_path / 'rows', n, batch=100)
+    _per_step_bag(tmp_path / 'topics', n)
+    rows = analyze_bag(tmp_path / 'rows')
+    topics = analyze_bag(tmp_path / 'topics')
+    # Independent: the metrics of the generated signals on their own grid.
+    t, error, bound, widened, torque = _control_signals(n)
+    expected = compute_metrics(t, error, bound, torque, 0.5)
+    for key in ('max_abs_error_after_T1', 'rms_error_after_T1', 'bound_held',
+                'max_abs_torque', 'rms_torque', 'bound_violation_samples'):
+        assert rows.results['metrics'][key] == pytest.approx(expected[key], rel=1e-12), key
+        assert topics.results['metrics'][key] == pytest.approx(expected[key], rel=1e-12), key
+    # A stamp of the epoch as float64 seconds (ns * 1e-9: the int's conversion and the
+    # product each round; 2**-22 s is the spacing there) is within about 0.4 us; t is the
+    # difference of two.
+    np.testing.assert_allclose(rows.series['time'], t, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(rows.series['widened_bound'], widened)
+    assert rows.results['widening'] == pytest.approx(topics.results['widening'], abs=1e-6)
+    assert rows.results['prescribed_performance']['unpaired_samples'] == 0
+    assert rows.results['time_base'].startswith('t = joint-state stamp')
+    assert topics.results['time_base'].startswith('t = log time')
+    # The batches are no per-period topic: nothing is expected of them per period.
+    health = rows.results['loop_health']['topics']['/controller/performance']
+    assert health['count'] == n // 100 and health['expected'] is None
+
+
+def test_performance_rows_without_a_column_are_refused_naming_it(tmp_path):
+    columns = tuple(c for c in PERFORMANCE_COLUMNS if c != 'bound')
+    _performance_bag(tmp_path / 'bag', 300, batch=100, columns=columns)
+    with pytest.raises(AnalysisError, match='lack the column bound'):
+        analyze_bag(tmp_path / 'bag')

@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 
+from fj_control.tools.cli import bench
 from fj_control.tools.cli.bench import (
     bench_environment,
     drift,
@@ -160,3 +161,58 @@ def test_steady_cores_is_ticks_over_time_per_node():
     cores = steady_cores(first, last, 100.0)
     assert cores == {'plant': pytest.approx(800 / 100 / 20.0),
                      'controller': pytest.approx(1000 / 100 / 20.0)}
+
+
+# -- live: one run's verdict from its steps -----------------------------------------------------
+
+def _live_series(n=3000, dt=1e-3, rho_inf=0.02):
+    t = np.arange(n) * dt
+    bound = np.maximum(rho_inf, 1.0 - t)  # rho_inf from t = 0.98 s
+    return {'time': t, 'error': 0.5 * bound * np.cos(20 * t), 'bound': bound.copy(),
+            'widened_bound': bound.copy(), 'torque': 40.0 * np.sin(3 * t)}
+
+
+def test_live_verdict_of_a_run_inside_its_bound():
+    v = bench.live_verdict(_live_series(), torque_limit=100.0, final_bound=0.02)
+    assert v['held'] and v['recovered'] and not v['diverged'] and v['torque_ok']
+    assert v['outside'] == 0 and v['steps'] == 3000
+    assert v['max_abs_torque'] == pytest.approx(40.0, rel=1e-3)
+
+
+def test_live_verdict_judges_the_bound_in_force_the_tail_and_the_torque():
+    s = _live_series()
+    s['error'][1500] = 0.03  # beyond rho_inf = 0.02 ...
+    v = bench.live_verdict(s, 100.0, 0.02)
+    assert not v['held'] and v['outside'] == 1 and v['recovered'] and not v['diverged']
+    s['widened_bound'][1500] = 0.05  # ... but inside the widened bound in force
+    assert bench.live_verdict(s, 100.0, 0.02)['held']
+    s['error'][-10] = 0.021  # the last second not inside rho_inf: not recovered, diverged
+    v = bench.live_verdict(s, 100.0, 0.02)
+    assert v['diverged'] and not v['recovered'] and not v['held']
+    s = _live_series()
+    s['bound'][-500:] = 0.3  # a restart 0.5 s before the end: rho not back at rho_inf
+    s['widened_bound'][-500:] = 0.3
+    v = bench.live_verdict(s, 100.0, 0.02)
+    assert v['held'] and not v['recovered'] and not v['diverged']
+    s['error'][7] = np.nan
+    assert bench.live_verdict(s, 100.0, 0.02)['diverged']
+    assert not bench.live_verdict(_live_series(), 39.0, 0.02)['torque_ok']
+
+
+def test_live_figures_count_the_runs_and_compare_the_targets():
+    ok = {'steps': 10, 'held': True, 'diverged': False, 'recovered': True,
+          'max_abs_torque': 60.0, 'bound_restarts': 0, 'saturation_restarts': 1, 'faults': 0,
+          'rate_hz': 990.0, 'lost': 0}
+    bad = {**ok, 'held': False, 'max_abs_torque': 100.0, 'bound_restarts': 2, 'rate_hz': 950.0}
+    figures = {f.name: f for f in bench.live_figures('live', [ok, bad, {'run': 'x'}], 3,
+                                                     100.0, idle=True)}
+    analysed = figures['runs analysed (of 3)']
+    assert analysed.value == 2 and analysed.ok is False
+    held = figures['runs with the bound held at every step']
+    assert held.value == 1 and held.ok is False
+    assert figures['runs diverged (last 1 s not inside rho_inf)'].ok is True
+    assert figures['max |torque| over the runs, N m'].value == 100.0
+    assert figures['max |torque| over the runs, N m'].ok is True
+    restarts = figures['restarts after a bound exit / after a stall, faults (total)']
+    assert restarts.value == '2 / 2 / 0'
+    assert figures['controller rate min / max, Hz'].value == '950 / 990'

@@ -548,7 +548,7 @@ def test_recorder_killed_mid_run_leaves_a_repairable_bag(run):
     # its span is in it, once.
     assert all(a < b for a, b in zip(stamps, stamps[1:]))
     missing = sorted({s for s in received if stamps[0] <= s <= stamps[-1]} - set(stamps))
-    assert not missing, (f'{len(missing)} of the joint states received in the bag\'s span '
+    assert not missing, (f"{len(missing)} of the joint states received in the bag's span "
                          f'are not in it, from {missing[0] * 1e-9:.3f} to '
                          f'{missing[-1] * 1e-9:.3f} s (the bag spans {stamps[0] * 1e-9:.3f} to '
                          f'{stamps[-1] * 1e-9:.3f} s)\n{repair.stdout}')

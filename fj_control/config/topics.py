@@ -63,7 +63,8 @@ TIMED_NODES = tuple(TIMING_COLUMNS)
 TIMING_COLUMNS_LOCKSTEP = ('time', 'period')
 
 #: Columns of the controller's performance batch, a row per step answered: ``stamp`` of the
-#: joint state answered (s; simulated time in lockstep), the tracking error ``error`` (rad,
+#: joint state answered (s since the epoch: float64, within about 0.5 us; simulated time
+#: in lockstep), the tracking error ``error`` (rad,
 #: to the reference the law tracks: the blended one during a start-up blend), ``bound`` rho
 #: (rad), ``transformed_error`` epsilon1, ``widened_bound`` rho_w (rad) and ``torque``, the
 #: command sent for that step (N m).

@@ -25,6 +25,13 @@ Sections (``fj-bench [SECTION ...]``, default all that need no DDS: core offline
   ``fj-simulate`` of the same config over the same controlled time;
 - ``lockstep``: steps per second of ``fj-run --lockstep --duration S`` (``--lockstep-duration``,
   5 s), recorded (the plant's loop_timing rate), separate and ``--composed``;
+- ``live`` (not in CI): the default, free-running with the real-time options and recorded
+  (``fj-run --realtime``), ``--live-runs`` times (10) on the otherwise idle machine and
+  ``--live-hog-runs`` times (5) beside the ``--graph-hog`` CPU hog, ``--live-duration`` s
+  each (30): every step of every run judged from its bag's performance rows
+  (:func:`live_verdict`): runs with the bound in force held at every step, diverged,
+  recovered by the end, the largest torque against the limit, restarts and faults, the
+  controller's rate, recorded messages lost;
 - ``soak`` (not in CI): the same graph free-running for ``--soak-duration`` (600 s),
   recorded: each node process's RSS (``/proc/<pid>/status`` VmRSS) every
   ``--soak-interval`` s, its growth from the end of the warm-up to the end (MiB, MiB/min),
@@ -560,6 +567,133 @@ def bench_lockstep(args: argparse.Namespace) -> list[Figure]:
         return side_by_side({c: _lockstep_run(args, c, Path(tmp)) for c in (False, True)})
 
 
+# -- live: the hardware-grade default, free-running, many times ------------------------------
+
+#: A run ends recovered if its last this-long (of steps) is at rho_inf and inside the bound.
+LIVE_TAIL_S = 1.0
+
+
+def live_verdict(series: Mapping[str, Any], torque_limit: float, final_bound: float
+                 ) -> dict[str, Any]:
+    """
+    Judge one free-running run from its analysed steps (``fj-analyze`` series).
+
+    ``held``: every step's |e| inside the bound in force (max(rho, rho_w)), from the first
+    step on (rho(0) contains e(0)); ``diverged``: a non-finite error, or the run's last
+    :data:`LIVE_TAIL_S` not inside rho_inf; ``recovered``: the last :data:`LIVE_TAIL_S` at
+    rho_inf with every |e| inside it (whatever happened before: restarts, stalls);
+    ``max_abs_torque`` against ``torque_limit`` (``torque_ok``).
+    """
+    import numpy as np
+
+    time_s = np.asarray(series['time'], float)
+    error = np.asarray(series['error'], float)
+    bound = np.asarray(series['bound'], float)
+    widened = np.asarray(series.get('widened_bound', bound), float)
+    torque = np.asarray(series['torque'], float)
+    in_force = np.maximum(bound, widened)
+    outside = ~(np.abs(error) < in_force)
+    tail = time_s >= time_s[-1] - LIVE_TAIL_S if time_s.size else time_s.astype(bool)
+    tail_inside = bool(np.all(np.abs(error[tail]) < final_bound)) if tail.any() else False
+    recovered = tail_inside and bool(np.all(bound[tail] == final_bound))
+    max_torque = float(np.max(np.abs(torque))) if torque.size else None
+    return {'steps': int(time_s.size), 'held': bool(time_s.size and not outside.any()),
+            'outside': int(np.count_nonzero(outside)),
+            'diverged': bool(not np.all(np.isfinite(error)) or not tail_inside),
+            'recovered': recovered, 'max_abs_torque': max_torque,
+            'torque_ok': max_torque is not None and max_torque <= torque_limit,
+            'max_abs_error': float(np.max(np.abs(error))) if error.size else None}
+
+
+def _live_run(args: argparse.Namespace, tmp: Path, k: int, hog: int) -> dict[str, Any]:
+    """One recorded ``fj-run --realtime`` of the default; its verdict and counters."""
+    from fj_control.bag import open_bag
+    from fj_control.config.schema import load_node
+    from fj_control.tools.analyze import analyze_bag
+
+    files = graph_files(args.live_params)
+    name = f'live-{k}' + (f'-hog{hog}' if hog else '')
+    record, log = tmp / name, tmp / f'{name}.log'
+    cmd = _module('fj_control.tools.cli.run', *files, '--duration',
+                  f'{args.live_duration:g}', '--record', str(record), *VARIANTS['rt'])
+    hogs = start_hog(hog, args.live_duration + HOG_MARGIN_S)
+    try:
+        status = _run(cmd, bench_environment(), log, args.live_duration + 120.0)
+    finally:
+        stop_hog(hogs)
+    out: dict[str, Any] = {'run': name, 'status': status}
+    if not (record / 'metadata.yaml').is_file():
+        return out
+    ctl = load_node(files, 'controller')
+    analysis = analyze_bag(record)
+    out.update(live_verdict(analysis.series, ctl['controller'].torque_limit,
+                            ctl['performance'].final_bound))
+    diag = next((d for n, d in analysis.results.get('diagnostics', {}).items()
+                 if n.endswith('/controller')), {})
+    values = diag.get('values', {})
+    for key in ('bound_restarts', 'saturation_restarts', 'faults', 'saturations'):
+        out[key] = int(float(values[key])) if key in values else None
+    rate = (analysis.results.get('loop_timing') or {}).get('controller', {}).get('rate_hz')
+    out['rate_hz'] = rate
+    with open_bag(record) as reader:
+        records = {m.name: m.data for m in reader.metadata()}
+    out['lost'] = (recording_loss(records['recording']).get('lost')
+                   if 'recording' in records else None)
+    return out
+
+
+def live_figures(label: str, runs: Sequence[Mapping[str, Any]], asked: int,
+                 torque_limit: float, idle: bool) -> list[Figure]:
+    """Compute the figures of a set of live runs (idle: the bound must hold in every one)."""
+    done = [r for r in runs if 'steps' in r]
+
+    def count(key: str) -> int:
+        return sum(bool(r.get(key)) for r in done)
+
+    def total(key: str) -> int | None:
+        values = [r.get(key) for r in done if r.get(key) is not None]
+        return sum(values) if values else None
+
+    torques = [r['max_abs_torque'] for r in done if r.get('max_abs_torque') is not None]
+    rates = [r['rate_hz'] for r in done if r.get('rate_hz') is not None]
+    return [
+        figure(label, f'runs analysed (of {asked})', len(done), '==', asked),
+        figure(label, 'runs with the bound held at every step', count('held'),
+               *(('==', len(done)) if idle else ('',))),
+        figure(label, 'runs diverged (last 1 s not inside rho_inf)', count('diverged'),
+               '==', 0),
+        figure(label, 'runs recovered (last 1 s at rho_inf, inside)', count('recovered'),
+               '==', len(done)),
+        figure(label, 'max |torque| over the runs, N m', max(torques) if torques else None,
+               '<=', torque_limit),
+        figure(label, 'restarts after a bound exit / after a stall, faults (total)', None,
+               shown=' / '.join(str(total(k)) for k in
+                                ('bound_restarts', 'saturation_restarts', 'faults'))),
+        figure(label, 'controller rate min / max, Hz', None,
+               shown=f'{min(rates):.0f} / {max(rates):.0f}' if rates else None),
+        figure(label, 'recorded messages lost (total)', total('lost')),
+    ]
+
+
+@section('live')
+def bench_live(args: argparse.Namespace) -> list[Figure]:
+    """Run the default free-running graph many times, idle and beside the hog; judge each."""
+    from fj_control.config.schema import load_node
+
+    limit = load_node(graph_files(args.live_params), 'controller')['controller'].torque_limit
+    keep = Path(args.keep) if args.keep else None
+    with tempfile.TemporaryDirectory(prefix='fj-bench-') as tmp:
+        base = keep or Path(tmp)
+        base.mkdir(parents=True, exist_ok=True)
+        idle = [_live_run(args, base, k, 0) for k in range(args.live_runs)]
+        hog = [_live_run(args, base, k, args.graph_hog) for k in range(args.live_hog_runs)]
+    for r in idle + hog:
+        print(f'  {json.dumps(r)}', flush=True)
+    return (live_figures('live', idle, args.live_runs, limit, True)
+            + live_figures(f'live + hog {args.graph_hog}', hog, args.live_hog_runs, limit,
+                           False))
+
+
 # -- the recorder --------------------------------------------------------------------------
 
 def _read_json_line(proc: subprocess.Popen, timeout: float) -> dict[str, Any] | None:
@@ -940,6 +1074,14 @@ def main(argv: list[str] | None = None) -> int:
                    help='sweep: runs on one worker (default 100)')
     p.add_argument('--sweep-duration', type=float, default=10.0,
                    help='sweep: simulated seconds per run (default 10)')
+    p.add_argument('--live-runs', type=int, default=10,
+                   help='live: recorded runs on the otherwise idle machine (default 10)')
+    p.add_argument('--live-hog-runs', type=int, default=5,
+                   help='live: runs beside the --graph-hog CPU hog (default 5)')
+    p.add_argument('--live-duration', type=float, default=30.0,
+                   help='live: seconds per run, start-up included (default 30)')
+    p.add_argument('--live-params', nargs='+', metavar='FILE',
+                   help='live: params files (default config/default.yaml)')
     p.add_argument('--json', type=Path, metavar='PATH', help='also write the figures as JSON')
     args = p.parse_args(argv)
     chosen = args.sections or ['core', 'offline', 'analysis']
