@@ -213,6 +213,6 @@ def test_live_figures_count_the_runs_and_compare_the_targets():
     assert figures['runs diverged (last 1 s not inside rho_inf)'].ok is True
     assert figures['max |torque| over the runs, N m'].value == 100.0
     assert figures['max |torque| over the runs, N m'].ok is True
-    restarts = figures['restarts after a bound exit / after a stall, faults (total)']
+    restarts = figures['restarts (all) / of them after a stall, faults (total)']
     assert restarts.value == '2 / 2 / 0'
     assert figures['controller rate min / max, Hz'].value == '950 / 990'

@@ -666,7 +666,7 @@ def live_figures(label: str, runs: Sequence[Mapping[str, Any]], asked: int,
                '==', len(done)),
         figure(label, 'max |torque| over the runs, N m', max(torques) if torques else None,
                '<=', torque_limit),
-        figure(label, 'restarts after a bound exit / after a stall, faults (total)', None,
+        figure(label, 'restarts (all) / of them after a stall, faults (total)', None,
                shown=' / '.join(str(total(k)) for k in
                                 ('bound_restarts', 'saturation_restarts', 'faults'))),
         figure(label, 'controller rate min / max, Hz', None,
