@@ -111,11 +111,12 @@ def test_simulated_bag_loop_health_is_exact(sims):
     lh = analyze_bag(bag).results['loop_health']
     assert lh['nominal_rate_hz'] == 1000.0
     # Every per-period topic of the simulated bag (fj_control.tools.recording), /clock too;
-    # the performance rows come in batches of telemetry_period = 0.1 s (100 steps).
+    # the performance and truth rows come in batches of telemetry_period = 0.1 s (100 steps).
     topics = dict(lh['topics'])
-    batches = topics.pop('/controller/performance')
-    assert batches['count'] == 21 and batches['expected'] is None
-    assert len(topics) == 6
+    for name in ('/controller/performance', '/plant/disturbance_true'):
+        batches = topics.pop(name)
+        assert batches['count'] == 21 and batches['expected'] is None
+    assert len(topics) == 5
     for name, t in topics.items():
         assert t['count'] == t['expected'] == 2001, name
         assert t['missing'] == 0
@@ -248,7 +249,7 @@ def test_synthetic_loop_health(synthetic):
     assert lat['latency_p50'] == pytest.approx(0.2e-3, abs=1e-15)
     assert lat['latency_max'] == pytest.approx(10.2e-3, abs=1e-15)
     assert lat['latency_p99'] == pytest.approx(np.percentile(latency, 99), abs=1e-15)
-    assert set(lh['absent_topics']) >= {'reference', 'disturbance_true'}
+    assert set(lh['absent_topics']) >= {'reference', 'plant/disturbance_true'}
 
 
 def test_synthetic_metrics_and_time_base(synthetic):

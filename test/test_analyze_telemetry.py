@@ -23,12 +23,15 @@ from fj_control.config.topics import (
     FLOAT64,
     float64,
     FLOAT64_ARRAY,
+    JOINT_STATE,
+    joint_state,
     PERFORMANCE_COLUMNS,
     row_batch,
     TIMING_COLUMNS,
+    TRUTH_COLUMNS,
 )
 from fj_control.core.loop_metrics import distribution, late_periods, loop_timing_statistics
-from fj_control.core.metrics import compute_metrics
+from fj_control.core.metrics import compute_metrics, estimator_metrics
 from fj_control.tools.analyze import AnalysisError, analyze_bag, write_outputs
 from fj_control.tools.analyze.cdr import decode_timing
 from fj_control.tools.analyze.load import RawTopic
@@ -226,7 +229,7 @@ def _control_signals(n):
     return t, error, bound, widened, torque
 
 
-def _performance_bag(path, n, batch, columns=PERFORMANCE_COLUMNS):
+def _performance_bag(path, n, batch, columns=PERFORMANCE_COLUMNS, extra=None):
     """Write a bag whose steps are controller/performance rows, ``batch`` rows a message."""
     t, error, bound, widened, torque = _control_signals(n)
     stamps = T0 + np.arange(n) * 1_000_000
@@ -244,6 +247,8 @@ def _performance_bag(path, n, batch, columns=PERFORMANCE_COLUMNS):
             rows = table[k:k + batch]
             writer.write_message('/controller/performance', row_batch(rows.tolist(), columns),
                                  int(stamps[min(k + batch, n) - 1]) + 500_000)
+        if extra is not None:
+            extra(writer, stamps)
 
 
 def _per_step_bag(path, n):
@@ -292,3 +297,41 @@ def test_performance_rows_without_a_column_are_refused_naming_it(tmp_path):
     _performance_bag(tmp_path / 'bag', 300, batch=100, columns=columns)
     with pytest.raises(AnalysisError, match='lack the column bound'):
         analyze_bag(tmp_path / 'bag')
+
+
+@pytest.mark.parametrize('truth_as', ['rows', 'joint_states'])
+def test_the_true_disturbance_is_paired_with_the_estimate_by_stamp(tmp_path, truth_as):
+    # The plant's rows (plant/disturbance_true, since 2026-12-22) and the per-sample
+    # JointState of older recordings give the same estimator errors, those of the arrays.
+    n = 1200
+    path = tmp_path / 'bag'
+    t = np.arange(n) * PERIOD
+    truth = np.column_stack([0.1 * np.sin(t), 0.2 * np.cos(3 * t)])
+    estimate = truth + np.column_stack([0.01 * np.exp(-t), 0.02 * np.sin(7 * t)])
+    names = ['fj_link', 'fj_motor']
+
+    def write(writer, stamps):
+        writer.add_topic('/disturbance_estimate', JOINT_STATE)
+        for k in range(0, n, 2):  # every other state estimated: a stamp without a partner
+            writer.write_message('/disturbance_estimate', joint_state(
+                int(stamps[k]), names, [], [], estimate[k].tolist()), int(stamps[k]) + 400_000)
+        if truth_as == 'rows':
+            writer.add_topic('/plant/disturbance_true', FLOAT64_ARRAY)
+            for k in range(0, n, 100):
+                rows = [[stamps[i] * 1e-9, *truth[i]] for i in range(k, min(k + 100, n))]
+                writer.write_message('/plant/disturbance_true',
+                                     row_batch(rows, TRUTH_COLUMNS), int(stamps[k + 99]))
+        else:
+            writer.add_topic('/disturbance_true', JOINT_STATE)
+            for k in range(n):
+                writer.write_message('/disturbance_true', joint_state(
+                    int(stamps[k]), names, [], [], truth[k].tolist()), int(stamps[k]) + 200_000)
+
+    _performance_bag(path, n, batch=100, extra=write)
+    got = analyze_bag(path).results['metrics']
+    even = np.arange(0, n, 2)
+    expected = estimator_metrics(t[even], (truth[even, 0], truth[even, 1]),
+                                 (estimate[even, 0], estimate[even, 1]), 0.5)
+    assert expected and set(expected) <= set(got)
+    for key, value in expected.items():
+        assert got[key] == pytest.approx(value, rel=1e-12), key

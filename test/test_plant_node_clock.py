@@ -67,7 +67,7 @@ def node(ros, monkeypatch, request):
     n.mode.poll.take = lambda: n.inbox.pop() if n.inbox else None
     n.published = []
     n.js_pub.publish = n.published.append
-    n.truth_pub.publish = lambda msg: None
+    n.truth.pub.publish = lambda msg: None
     n.clocks = clocks
     yield n
     n.destroy_node()

@@ -23,7 +23,10 @@ TORQUE_COMMAND_TOPIC = 'torque_command'
 TORQUE_COMMAND_STAMPED_TOPIC = 'torque_command_stamped'
 REFERENCE_TOPIC = 'reference'
 DISTURBANCE_ESTIMATE_TOPIC = 'disturbance_estimate'
-DISTURBANCE_TRUE_TOPIC = 'disturbance_true'
+#: The simulated plant's true lumped disturbances in batches (its private
+#: ``~/disturbance_true``); recordings before 2026-12-22 have a per-sample JointState
+#: ``disturbance_true`` instead.
+DISTURBANCE_TRUE_TOPIC = 'plant/disturbance_true'
 TRACKING_ERROR_TOPIC = 'tracking_error'
 PERFORMANCE_BOUND_TOPIC = 'performance_bound'
 TRANSFORMED_ERROR_TOPIC = 'transformed_error'
@@ -70,6 +73,9 @@ TIMING_COLUMNS_LOCKSTEP = ('time', 'period')
 #: command sent for that step (N m).
 PERFORMANCE_COLUMNS = ('stamp', 'error', 'bound', 'transformed_error', 'widened_bound',
                        'torque')
+#: Columns of the simulated plant's truth batch, a row per joint state published: its
+#: ``stamp`` (as in :data:`PERFORMANCE_COLUMNS`) and delta1, delta2 of Eq.(2) (N m).
+TRUTH_COLUMNS = ('stamp', 'link', 'motor')
 #: The per-step Float64 copies of four of those columns (``telemetry: per_step`` only).
 PER_STEP_TOPICS = (TRACKING_ERROR_TOPIC, PERFORMANCE_BOUND_TOPIC, TRANSFORMED_ERROR_TOPIC,
                    WIDENED_BOUND_TOPIC)
@@ -120,9 +126,10 @@ TOPICS: tuple[Topic, ...] = (
     Topic(DISTURBANCE_ESTIMATE_TOPIC, JOINT_STATE, 'estimator', ('controller',), 'N m',
           'name [link_joint, motor_joint]; effort [delta1_hat, delta2_hat] of Eq.(14); '
           'stamp = stamp of the joint state it was computed from'),
-    Topic(DISTURBANCE_TRUE_TOPIC, JOINT_STATE, 'plant (simulation only)', (), 'N m',
-          'name [link_joint, motor_joint]; effort [delta1, delta2], the true lumped '
-          'disturbances of Eq.(2) (for the estimator metrics)'),
+    Topic(DISTURBANCE_TRUE_TOPIC, FLOAT64_ARRAY, 'plant (simulation only)', (), 's, N m',
+          'the true lumped disturbances of Eq.(2), for the estimator metrics, in batches every '
+          f'telemetry_period: rows = joint states published, columns {", ".join(TRUTH_COLUMNS)} '
+          '(the joint state stamp, delta1, delta2)'),
     Topic(PERFORMANCE_TOPIC, FLOAT64_ARRAY, 'controller', (), 's, rad, 1, N m',
           'per-step telemetry in batches every telemetry_period: rows = steps answered, '
           f'columns {", ".join(PERFORMANCE_COLUMNS)} (dim[1].label lists them): the joint '

@@ -83,6 +83,7 @@ from fj_control.config.topics import (
     DISTURBANCE_ESTIMATE_TOPIC,
     JOINT_STATES_TOPIC,
     PERFORMANCE_BOUND_TOPIC,
+    PERFORMANCE_COLUMNS,
     REFERENCE_TOPIC,
     TRACKING_ERROR_TOPIC,
     TRANSFORMED_ERROR_TOPIC,
@@ -97,7 +98,7 @@ from fj_control.core.trajectories import shift_reference
 from fj_control.ros.base import ManagedNode
 from fj_control.ros.command_outputs import CommandOutputs
 from fj_control.ros.endpoints import PolledSubscription, publisher, subscription, Throttled
-from fj_control.ros.health import counters, ERROR, node_health, OK, PerformanceBatches, WARN
+from fj_control.ros.health import counters, ERROR, node_health, OK, RowBatches, WARN
 from fj_control.ros.messages import JointSample, JointStateParser
 from fj_control.ros.runtime import main as node_main
 
@@ -134,7 +135,8 @@ class ControllerNode(ManagedNode):
         # The torque in each message the drivers take (command_outputs).
         self.outputs = CommandOutputs(self, g['shell'], motor)
         self.limited = 0
-        self.performance = PerformanceBatches(self, loop.telemetry_period)
+        self.performance = RowBatches(self, '~/performance', PERFORMANCE_COLUMNS,
+                                      loop.telemetry_period)
         self.telemetry = {name: publisher(self, Float64, name)
                           for name in (TRACKING_ERROR_TOPIC, PERFORMANCE_BOUND_TOPIC,
                                        TRANSFORMED_ERROR_TOPIC, WIDENED_BOUND_TOPIC)

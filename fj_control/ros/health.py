@@ -7,8 +7,9 @@ What every node reports about itself: loop timing (``~/loop_timing``) and ``/dia
   batch instead of one per period and column, so that the telemetry costs the nodes and the
   recorder about 1 % of the graph's messages. Recording a row is a few list appends; the
   batch is published from the period that fills it, without a timer of its own.
-- :class:`PerformanceBatches` does the same for the controller's per-step telemetry
-  (``~/performance``: error, bounds, torque of each step answered).
+- :class:`RowBatches` does the same for other rows: the controller's per-step telemetry
+  (``~/performance``: error, bounds, torque of each step answered) and the simulated plant's
+  true disturbances (``~/disturbance_true``).
 - :class:`Diagnostics` publishes one ``diagnostic_msgs/DiagnosticStatus`` for its node on
   ``/diagnostics`` every ``diagnostics_period`` (a steady-clock timer: it reports in
   lockstep too, whatever the simulated clock does). The node supplies level, message and
@@ -31,7 +32,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from fj_control.config.topics import PERFORMANCE_COLUMNS, TIMING_COLUMNS, TIMING_COLUMNS_LOCKSTEP
+from fj_control.config.topics import TIMING_COLUMNS, TIMING_COLUMNS_LOCKSTEP
 from fj_control.core.loop_metrics import loop_timing_statistics
 from fj_control.ros.endpoints import OVERRIDES
 
@@ -105,26 +106,19 @@ class RowBatches:
         self._last_publish = now
         return complete
 
+    def row(self, *values: float) -> None:
+        """Append one row (the columns in order), publishing the batch before it when due."""
+        now = time.monotonic()
+        if self._due(now):
+            self._publish(now)
+        self._data.extend(values)
+
     def flush(self) -> bool:
         """Publish the rows not yet published (at shutdown); return whether there were any."""
         if len(self._data) < self.width:
             return False
         self._publish(time.monotonic())
         return True
-
-
-class PerformanceBatches(RowBatches):
-    """The controller's per-step telemetry (:data:`PERFORMANCE_COLUMNS`) on ``~/performance``."""
-
-    def __init__(self, node: Node, period: float):
-        super().__init__(node, '~/performance', PERFORMANCE_COLUMNS, period)
-
-    def row(self, *values: float) -> None:
-        """Append one step's row (the columns in order)."""
-        now = time.monotonic()
-        if self._due(now):
-            self._publish(now)
-        self._data.extend(values)
 
 
 class LoopTiming(RowBatches):

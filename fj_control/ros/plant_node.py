@@ -3,8 +3,10 @@ Plant node: the simulated flexible joint of Eq.(1) behind a joint driver's topic
 
 Publishes ``joint_states`` (names [link_joint, motor_joint]; position, velocity through the
 sensor model; effort [spring torque K(theta - q), torque applied over the period that ends
-at the stamp]) and ``disturbance_true``; subscribes ``torque_command_stamped`` (the motor
-joint's effort, stamped with the joint state it answers), or ``torque_command``
+at the stamp]) and, for the record, the true lumped disturbances as rows of
+``~/disturbance_true`` (one batch per ``telemetry_period``); subscribes
+``torque_command_stamped`` (the motor joint's effort, stamped with the joint state it
+answers), or ``torque_command``
 (std_msgs/Float64) with ``command_input: float64``. Free-running, a stamped command older
 than ``command_timeout`` when it arrives is rejected as stale.
 
@@ -54,10 +56,10 @@ from std_msgs.msg import Float64
 
 from fj_control.config.schema import make_component
 from fj_control.config.topics import (
-    DISTURBANCE_TRUE_TOPIC,
     JOINT_STATES_TOPIC,
     TORQUE_COMMAND_STAMPED_TOPIC,
     TORQUE_COMMAND_TOPIC,
+    TRUTH_COLUMNS,
 )
 from fj_control.core.sampling import period_ns
 from fj_control.ros.base import FjNode
@@ -68,7 +70,7 @@ from fj_control.ros.endpoints import (
     subscription,
     Throttled,
 )
-from fj_control.ros.health import counters, node_health, OK, WARN
+from fj_control.ros.health import counters, node_health, OK, RowBatches, WARN
 from fj_control.ros.messages import CommandParser
 from fj_control.ros.runtime import main as node_main
 from fj_control.sim.actuator import Drive
@@ -117,7 +119,9 @@ class PlantNode(FjNode):
             self.get_logger().warning('lockstep without use_sim_time: the other nodes should '
                                       'run on the /clock this node publishes')
         self.js_pub = publisher(self, JointState, JOINT_STATES_TOPIC)
-        self.truth_pub = publisher(self, JointState, DISTURBANCE_TRUE_TOPIC)
+        # The truth is for the record only: rows in batches, not a message per sample.
+        self.truth = RowBatches(self, '~/disturbance_true', TRUTH_COLUMNS,
+                                loop.telemetry_period)
         command_type, command_topic = ((JointState, TORQUE_COMMAND_STAMPED_TOPIC)
                                        if g['shell'].command_input == 'stamped'
                                        else (Float64, TORQUE_COMMAND_TOPIC))
@@ -162,8 +166,8 @@ class PlantNode(FjNode):
 
     # --- sampling and commands --------------------------------------------------------------
 
-    def sample(self, ns: int) -> tuple[JointState, JointState]:
-        """joint_states and disturbance_true of the current plant state, stamped ``ns``."""
+    def sample(self, ns: int) -> JointState:
+        """Return joint_states of the current plant state, stamped ``ns``; record the truth."""
         plant = self.plant
         q, qd, th, thd = self.sensors.measure(plant.state, self.sample_dt)
         js = JointState()
@@ -173,11 +177,12 @@ class PlantNode(FjNode):
         js.velocity = [qd, thd]
         js.effort = [plant.spring_torque(), plant.applied_torque]
         d1, d2 = plant.lumped_disturbances(self.model)
-        truth = JointState()
-        truth.header.stamp = js.header.stamp
-        truth.name = self.names
-        truth.effort = [d1, d2]
-        return js, truth
+        self.truth.row(ns * 1e-9, d1, d2)
+        return js
+
+    def telemetry_batches(self) -> list[Any]:
+        """Loop timing and the truth rows (flushed at shutdown)."""
+        return [*super().telemetry_batches(), self.truth]
 
     @property
     def bad_commands(self) -> int:
@@ -353,9 +358,7 @@ class FreeRunning:
         return changes
 
     def _publish(self) -> None:
-        js, truth = self.node.sample(self.stamp_ns)
-        self.node.js_pub.publish(js)
-        self.node.truth_pub.publish(truth)
+        self.node.js_pub.publish(self.node.sample(self.stamp_ns))
 
     def status_values(self) -> dict:
         """Return the mode's own /diagnostics values."""
@@ -443,13 +446,12 @@ class Lockstep:
         node = self.node
         node.timing.mark()
         ns = self.k * node.dt_ns
-        js, truth = node.sample(ns)
+        js = node.sample(ns)
         clock = ClockMsg()
         clock.clock = js.header.stamp
         self.js_msg, self.clock_msg = js, clock
         self.clock_pub.publish(clock)
         node.js_pub.publish(js)
-        node.truth_pub.publish(truth)
         now = time.monotonic()
         self.count = 1
         self.first_sent = self.sent_at = self.reported_at = now

@@ -3,11 +3,11 @@ Write an offline run as a bag with the node graph's topics, types and encoding.
 
 Each control period k produces what the nodes would publish for that step, stamped with the
 simulated time t_k (log time = publish time = t_k: an offline run has no transport delay):
-``/joint_states``, ``/reference``, ``/disturbance_estimate``, ``/disturbance_true``,
-``/torque_command`` and ``/clock`` (absolute, as ``ros2 bag record`` names the topics of a
-root-namespace graph), and the controller's ``/controller/performance`` rows in batches of
-``telemetry_period`` (:meth:`SimulationBag.finish` writes the last one). So ``fj-analyze``
-reads a simulated run exactly as a recorded one.
+``/joint_states``, ``/reference``, ``/disturbance_estimate``, ``/torque_command`` and
+``/clock`` (absolute, as ``ros2 bag record`` names the topics of a root-namespace graph), and
+the controller's ``/controller/performance`` and the plant's ``/plant/disturbance_true`` rows
+in batches of ``telemetry_period`` (:meth:`SimulationBag.finish` writes the last ones). So
+``fj-analyze`` reads a simulated run exactly as a recorded one.
 
 There is no loop telemetry offline: no ``<node>/loop_timing`` and no ``/diagnostics`` (an
 offline step has no wall-clock period, input age or latency to measure); the analyser says
@@ -27,6 +27,7 @@ from fj_control.config.schema import to_ros_parameters
 from fj_control.config.topics import (
     CLOCK,
     clock,
+    DISTURBANCE_TRUE_TOPIC,
     FLOAT64,
     float64,
     FLOAT64_ARRAY,
@@ -35,6 +36,7 @@ from fj_control.config.topics import (
     PERFORMANCE_COLUMNS,
     PERFORMANCE_TOPIC,
     row_batch,
+    TRUTH_COLUMNS,
 )
 
 
@@ -50,13 +52,14 @@ class SimulationBag:
         self.link, self.motor = loop.link_joint, loop.motor_joint
         for name, type_name in (('joint_states', JOINT_STATE), ('reference', JOINT_STATE),
                                 ('disturbance_estimate', JOINT_STATE),
-                                ('disturbance_true', JOINT_STATE),
+                                (DISTURBANCE_TRUE_TOPIC, FLOAT64_ARRAY),
                                 ('torque_command', FLOAT64), (PERFORMANCE_TOPIC, FLOAT64_ARRAY),
                                 ('/clock', CLOCK)):
             writer.add_topic(self.topic(name), type_name)
         # The controller node's batches: a message every telemetry_period of steps.
         self.batch_steps = max(1, round(loop.telemetry_period * 1e9 / dt_ns))
         self._rows: list[list[float]] = []
+        self._truth: list[list[float]] = []
         self._last_ns = 0
         # The bag describes itself: parameters of every node, params files, version, mode.
         writer.add_metadata('fj', {'package_version': __version__, 'clock_mode': 'offline',
@@ -86,8 +89,7 @@ class SimulationBag:
             ns, both, [s['measured_link_angle'], s['measured_motor_angle']],
             [s['measured_link_velocity'], s['measured_motor_velocity']],
             [s['spring_torque'], s['applied_torque']]), ns, ns)
-        w.write_message('/disturbance_true', joint_state(
-            ns, both, [], [], [s['link_disturbance'], s['motor_disturbance']]), ns, ns)
+        self._truth.append([ns * 1e-9, s['link_disturbance'], s['motor_disturbance']])
         w.write_message('/reference', joint_state(
             ns, [self.link], [s['reference']], [s['reference_rate']], [s['reference_accel']]),
             ns, ns)
@@ -105,9 +107,10 @@ class SimulationBag:
             self.finish()
 
     def finish(self) -> None:
-        """Write the performance rows not yet written (call once the run has ended)."""
-        if self._rows:
-            self.writer.write_message(self.topic(PERFORMANCE_TOPIC),
-                                      row_batch(self._rows, PERFORMANCE_COLUMNS),
-                                      self._last_ns, self._last_ns)
-            self._rows = []
+        """Write the rows not yet written (call once the run has ended)."""
+        for topic, rows, columns in ((PERFORMANCE_TOPIC, self._rows, PERFORMANCE_COLUMNS),
+                                     (DISTURBANCE_TRUE_TOPIC, self._truth, TRUTH_COLUMNS)):
+            if rows:
+                self.writer.write_message(self.topic(topic), row_batch(rows, columns),
+                                          self._last_ns, self._last_ns)
+        self._rows, self._truth = [], []

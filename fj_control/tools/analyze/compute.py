@@ -40,7 +40,13 @@ from typing import Any
 import numpy as np
 
 from fj_control.bag import BagSummary, open_bag
-from fj_control.config.topics import PERFORMANCE_COLUMNS, PERFORMANCE_TOPIC, TIMED_NODES, TOPICS
+from fj_control.config.topics import (
+    DISTURBANCE_TRUE_TOPIC,
+    PERFORMANCE_COLUMNS,
+    PERFORMANCE_TOPIC,
+    TIMED_NODES,
+    TOPICS,
+)
 from fj_control.core.loop_metrics import loop_timing_statistics
 from fj_control.core.metrics import (
     compute_metrics,
@@ -65,16 +71,20 @@ from fj_control.tools.analyze.load import RawTopic, read_topics
 #: The per-step topics a bag without performance batches needs (telemetry per_step, older
 #: recordings); ``torque_command`` is needed for the latency either way.
 REQUIRED = ('tracking_error', 'performance_bound', 'torque_command')
+#: The per-sample JointState of the true disturbances in recordings before 2026-12-22.
+LEGACY_TRUTH = 'disturbance_true'
 SIGNAL_TOPICS = (PERFORMANCE_TOPIC,) + REQUIRED + ('widened_bound', 'joint_states',
                                                    'reference', 'disturbance_estimate',
-                                                   'disturbance_true')
+                                                   DISTURBANCE_TRUE_TOPIC, LEGACY_TRUTH)
+#: Estimate and truth are paired within this of each other's stamp.
+STAMP_TOLERANCE_NS = 1_000
 TIMING_TOPICS = tuple(f'{node}/loop_timing' for node in TIMED_NODES)
 DIAGNOSTICS_TOPIC = '/diagnostics'
 TELEMETRY_TOPICS = TIMING_TOPICS + (DIAGNOSTICS_TOPIC,)
 #: Topics that do not carry a message per control period.
-BATCHED_TOPICS = TELEMETRY_TOPICS + (PERFORMANCE_TOPIC,)
+BATCHED_TOPICS = TELEMETRY_TOPICS + (PERFORMANCE_TOPIC, DISTURBANCE_TRUE_TOPIC)
 OFFLINE = 'no loop telemetry offline (fj-simulate)'
-OPTIONAL = {'disturbance_true': 'published by the simulated plant only',
+OPTIONAL = {DISTURBANCE_TRUE_TOPIC: 'published by the simulated plant only',
             '/clock': 'published in lockstep runs only',
             **{name: OFFLINE for name in TELEMETRY_TOPICS}}
 #: Diagnostics counters shown in the report (all values are in analysis.json).
@@ -152,8 +162,7 @@ def resolve_topics(names: Iterable[str], namespace: str | None = None) -> dict[s
     """
     names = list(names)
     out: dict[str, str] = {}
-    for topic in TOPICS:
-        want = topic.name
+    for want in [t.name for t in TOPICS] + [LEGACY_TRUTH]:
         if want.startswith('/'):
             hits = [n for n in names if n == want]
         elif namespace:
@@ -162,6 +171,8 @@ def resolve_topics(names: Iterable[str], namespace: str | None = None) -> dict[s
         else:
             hits = [n for n in names if _strip(n) == want] or [
                 n for n in names if _strip(n).endswith('/' + want)]
+        if want == LEGACY_TRUTH:  # not the rows' ``plant/disturbance_true``
+            hits = [n for n in hits if n not in out.values()]
         if len(hits) > 1:
             raise AnalysisError(f'topic {want!r} matches several topics of the bag '
                                 f'({", ".join(sorted(hits))}); choose one with --namespace')
@@ -579,6 +590,22 @@ def _per_step_steps(raw: Mapping[str, RawTopic], topics: Mapping[str, str],
                   unpaired=int(np.count_nonzero(~paired)))
 
 
+def _truth(raw: Mapping[str, RawTopic], topics: Mapping[str, str], joints: tuple[str, str]
+           ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Return the true disturbances ``(stamp ns, (n, 2) delta1, delta2)``, or None."""
+    if DISTURBANCE_TRUE_TOPIC in topics and raw[topics[DISTURBANCE_TRUE_TOPIC]].count:
+        rows = decode_timing(raw[topics[DISTURBANCE_TRUE_TOPIC]])
+        stamp = rows.column('stamp')
+        ok = np.isfinite(stamp)
+        return (np.round(stamp[ok] * 1e9).astype(np.int64),
+                np.column_stack([rows.column('link')[ok], rows.column('motor')[ok]]))
+    if LEGACY_TRUTH in topics and raw[topics[LEGACY_TRUTH]].count:
+        truth = decode_joint_states(raw[topics[LEGACY_TRUTH]], joints)
+        order = np.argsort(truth.stamp_ns, kind='stable')
+        return truth.stamp_ns[order], truth.effort[order]
+    return None
+
+
 def _estimator(raw: Mapping[str, RawTopic], topics: Mapping[str, str],
                states: JointStates | None, steps: _Steps, t1: float,
                joints: tuple[str, str], series: dict[str, Any], notes: list[str]
@@ -590,15 +617,19 @@ def _estimator(raw: Mapping[str, RawTopic], topics: Mapping[str, str],
     est_raw = raw[topics['disturbance_estimate']]
     estimate = decode_joint_states(est_raw, joints)
     series.update(estimate_time=_seconds(est_raw.log_ns, t0), estimate=estimate.effort)
-    if 'disturbance_true' not in topics or not raw[topics['disturbance_true']].count:
+    truth = _truth(raw, topics, joints)
+    if truth is None:
         notes.append('no disturbance_true (a recording of real hardware has none): no '
                      'estimator errors')
         return {}
-    true_raw = raw[topics['disturbance_true']]
-    truth = decode_joint_states(true_raw, joints)
-    series.update(truth_time=_seconds(true_raw.log_ns, t0), truth=truth.effort)
-    common, i_est, i_true = np.intersect1d(estimate.stamp_ns, truth.stamp_ns,
-                                           return_indices=True)
+    truth_ns, truth_effort = truth
+    series.update(truth_time=_seconds(truth_ns, t0), truth=truth_effort)
+    # Paired by stamp: both carry the stamp of the joint state they belong to (the rows as
+    # float64 seconds, within 1 us of it; samples are a period apart).
+    stamps, i_est = np.unique(estimate.stamp_ns, return_index=True)
+    i_true = match_nearest(stamps, truth_ns, STAMP_TOLERANCE_NS)
+    found = i_true >= 0
+    common, i_est, i_true = stamps[found], i_est[found], i_true[found]
     if common.size == 0:
         notes.append('disturbance_estimate and disturbance_true share no header stamp: no '
                      'estimator errors')
@@ -616,7 +647,7 @@ def _estimator(raw: Mapping[str, RawTopic], topics: Mapping[str, str],
         k = int(np.searchsorted(js_log, t0, side='right')) - 1
         origin = int(states.stamp_ns[max(k, 0)])
     time = _seconds(common, origin)
-    return estimator_metrics(time, (truth.effort[i_true, 0], truth.effort[i_true, 1]),
+    return estimator_metrics(time, (truth_effort[i_true, 0], truth_effort[i_true, 1]),
                              (estimate.effort[i_est, 0], estimate.effort[i_est, 1]), t1)
 
 
