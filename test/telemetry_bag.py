@@ -13,17 +13,13 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from fj_control.config.topics import stamp
+from fj_control.config.topics import row_batch, stamp
 
 
 def loop_timing(rows: np.ndarray, columns: Sequence[str]) -> dict:
     """std_msgs/Float64MultiArray of one batch (``rows``: shape (n, len(columns)))."""
     rows = np.asarray(rows, dtype=float).reshape(-1, len(columns))
-    n, m = rows.shape
-    return {'layout': {'dim': [{'label': 'sample', 'size': n, 'stride': n * m},
-                               {'label': ','.join(columns), 'size': m, 'stride': m}],
-                       'data_offset': 0},
-            'data': rows.ravel().tolist()}
+    return row_batch(rows.tolist(), tuple(columns))
 
 
 def diagnostics(ns: int, statuses: Sequence[tuple[int, str, str, Mapping[str, str]]]) -> dict:

@@ -120,8 +120,8 @@ def test_every_thread_gets_policy_priority_and_affinity_and_memory_is_locked(
     assert sorted(c for c in fake.calls if c[0] == 'setaffinity') == [
         ('setaffinity', tid, {0, 1}) for tid in THREADS]
     assert [c for c in fake.calls if c[0] == 'mlockall'] == [('mlockall', MCL_CURRENT_OR_FUTURE)]
-    # Locked before any thread is real-time: faulting every page in (about 120 ms of CPU)
-    # at SCHED_FIFO would hold a CPU from the threads below it.
+    # Locked before any thread is real-time: faulting every page in at SCHED_FIFO would
+    # hold a CPU from the threads below it.
     assert fake.calls[0] == ('mlockall', MCL_CURRENT_OR_FUTURE)
     name = {'fifo': 'SCHED_FIFO', 'rr': 'SCHED_RR'}[policy]
     assert realtime.describe(params) == f'{name} priority 70, CPUs [0, 1], memory locked'

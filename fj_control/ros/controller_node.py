@@ -5,7 +5,7 @@ Subscribes ``joint_states``, ``reference`` and ``disturbance_estimate``; publish
 on its command outputs (``command_outputs``, :mod:`fj_control.ros.command_outputs`: by default
 ``torque_command`` and ``torque_command_stamped``) and its per-step telemetry in batches on
 ``~/performance`` (error, bounds, torque of every step: one message per ``telemetry_period``
-instead of four per step, which cost the graph and the recorder a fifth of their CPU at 1 kHz;
+instead of four per step, docs/performance.md "Fewer messages per period";
 ``telemetry: per_step`` adds the four std_msgs/Float64 topics ``tracking_error``,
 ``performance_bound``, ``transformed_error``, ``widened_bound``). How samples become steps
 is one of two strategies, chosen by the ``lockstep`` parameter; the step itself

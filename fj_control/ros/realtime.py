@@ -120,10 +120,10 @@ def apply_realtime(params: RealtimeParams) -> list[Refusal]:
         if params.gc == 'manual':
             gc.disable()
     if params.lock_memory:
-        # Before the scheduling policy: locking faults in every mapped page (about 120 ms of
-        # CPU for a node process), which at SCHED_FIFO would hold a CPU from every thread
-        # of lower priority (a recorder) and from the running graph's threads of equal
-        # priority whenever a node starts (docs/performance.md, "Real-time options").
+        # Before the scheduling policy: locking faults in every mapped page, which at
+        # SCHED_FIFO would hold a CPU from every thread of lower priority (a recorder) and
+        # from the running graph's threads of equal priority whenever a node starts
+        # (docs/performance.md, "Real-time options", has the cost).
         code = lock_memory()
         if code:
             refused.append(Refusal('lock_memory',

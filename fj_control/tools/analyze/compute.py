@@ -171,8 +171,9 @@ def resolve_topics(names: Iterable[str], namespace: str | None = None) -> dict[s
         else:
             hits = [n for n in names if _strip(n) == want] or [
                 n for n in names if _strip(n).endswith('/' + want)]
-        if want == LEGACY_TRUTH:  # not the rows' ``plant/disturbance_true``
-            hits = [n for n in hits if n not in out.values()]
+        # A bag topic answers one contract name, the first that claims it (the old name
+        # ``disturbance_true`` comes last: ``/plant/disturbance_true`` is the rows').
+        hits = [n for n in hits if n not in out.values()]
         if len(hits) > 1:
             raise AnalysisError(f'topic {want!r} matches several topics of the bag '
                                 f'({", ".join(sorted(hits))}); choose one with --namespace')
@@ -538,10 +539,6 @@ def _per_step_steps(raw: Mapping[str, RawTopic], topics: Mapping[str, str],
     tracking_error, performance_bound and torque_command, one sample each per controller
     period, paired by nearest log time within half a period (lockstep: by order).
     """
-    missing = [n for n in REQUIRED if n not in topics or not raw[topics[n]].count]
-    if missing:
-        raise MissingTopicsError(f'no {PERFORMANCE_TOPIC} rows and no {", ".join(missing)}: '
-                                 'no controller steps to analyse')
     te_raw = raw[topics['tracking_error']]
     rho_raw = raw[topics['performance_bound']]
     tau_raw = raw[topics['torque_command']]
