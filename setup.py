@@ -24,6 +24,8 @@ setup(
     name=PACKAGE_NAME,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*']),
+    # The Fast DDS profile fj-run and the tests hand to their processes (config/graph.py).
+    package_data={'fj_control.config': ['*.xml']},
     data_files=[
         # Marker in the ament resource index: how ros2 and ament_index find the package.
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE_NAME]),

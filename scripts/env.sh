@@ -11,6 +11,10 @@
 #                                            a SIGKILLed peer stalls the others' writers; acts
 #                                            with SUBNET only (under LOCALHOST rmw_fastrtps
 #                                            sets shared memory + UDP itself: docs/failures.md)
+#   FASTRTPS_DEFAULT_PROFILES_FILE           under LOCALHOST without ROS_STATIC_PEERS, unless
+#                                            set: the loopback profile (fj_control/config/
+#                                            fastdds_loopback.xml), which puts the data on UDP
+#                                            there; removed otherwise, your own profile is kept
 #   ROS_DOMAIN_ID                            FJ_DOMAIN_ID if set, else derived from this
 #                                            shell's process id (1..100), so that concurrent
 #                                            sessions on one machine do not see each other
@@ -40,6 +44,16 @@ case "${FJ_DISCOVERY_RANGE:-LOCALHOST}" in
 esac
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 export FASTDDS_BUILTIN_TRANSPORTS="${FASTDDS_BUILTIN_TRANSPORTS:-UDPv4}"
+# The same rule as fj_control.config.graph.transport_environment.
+if [ "$ROS_AUTOMATIC_DISCOVERY_RANGE" = LOCALHOST ] && [ -z "${ROS_STATIC_PEERS:-}" ]; then
+    if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ]; then
+        export FASTRTPS_DEFAULT_PROFILES_FILE="$FJ_ROOT/fj_control/config/fastdds_loopback.xml"
+    fi
+else
+    case "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" in
+        */fastdds_loopback.xml) unset FASTRTPS_DEFAULT_PROFILES_FILE ;;
+    esac
+fi
 
 if [ -n "${FJ_DOMAIN_ID:-}" ]; then
     case "$FJ_DOMAIN_ID" in

@@ -18,6 +18,8 @@ import time
 
 import pytest
 
+from fj_control.config.graph import transport_environment
+
 #: Domain ids between two xdist workers: FJ_DOMAIN_ID is at most 101 (scripts/env.sh), so
 #: the second worker's id stays within Fast DDS's 0..232.
 WORKER_DOMAIN_STRIDE = 100
@@ -44,12 +46,15 @@ def _session_domain_id():
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ['ROS_DOMAIN_ID'] = str(_session_domain_id())
-# scripts/env.sh's transport (docs/failures.md), also for a pytest started without it.
-os.environ.setdefault('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
 # The deployment switch (scripts/env.sh, fj-run) must not reach the tests' graphs, nor a
 # static peer list their participants.
 os.environ.pop('FJ_DISCOVERY_RANGE', None)
 os.environ.pop('ROS_STATIC_PEERS', None)
+# scripts/env.sh's transport (docs/failures.md), whatever the caller's shell chose: UDP, under
+# LOCALHOST through the loopback profile, for this process and every child.
+os.environ.pop('FASTDDS_BUILTIN_TRANSPORTS', None)
+os.environ.pop('FASTRTPS_DEFAULT_PROFILES_FILE', None)
+transport_environment(os.environ)
 
 
 def subprocess_env(extra=None):

@@ -26,6 +26,7 @@ import sys
 
 import pytest
 
+from fj_control.config.graph import LOOPBACK_PROFILE, transport_environment
 from fj_control.tools.cli.run import child_environment
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,6 +76,9 @@ def two_hosts(tmp_path_factory, ros_env):
                    PEERS_B=peers_b, PYTHON=sys.executable, PROBE=str(PROBE),
                    LISTEN_S=str(LISTEN_S), HOST_B=str(work / 'host_b.sh'))
         env.pop('ROS_STATIC_PEERS', None)
+        # Static peers or another range: transport_environment would drop the loopback profile
+        # (the peers set inside the hosts' scripts, out of its sight).
+        env.pop('FASTRTPS_DEFAULT_PROFILES_FILE', None)
         done = subprocess.run(['unshare', '-rnm', 'sh', str(work / 'host_a.sh')], env=env,
                               capture_output=True, text=True, timeout=60, check=False)
         assert done.returncode in (0, 3), (done.returncode, done.stdout, done.stderr)
@@ -123,6 +127,71 @@ def test_the_graph_runs_on_udp_unless_the_environment_chooses_a_transport():
     done = subprocess.run(shell, cwd=ROOT, env=dict(env, FASTDDS_BUILTIN_TRANSPORTS='SHM'),
                           capture_output=True, text=True, timeout=10, check=True)
     assert done.stdout.strip() == 'SHM'
+
+
+def test_localhost_gets_the_loopback_profile_and_another_range_loses_it():
+    base = {k: v for k, v in os.environ.items() if k != 'FASTRTPS_DEFAULT_PROFILES_FILE'}
+    local = transport_environment(dict(base, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'))
+    assert local['FASTRTPS_DEFAULT_PROFILES_FILE'] == str(LOOPBACK_PROFILE)
+    assert LOOPBACK_PROFILE.is_file()
+    own = transport_environment(dict(base, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+                                     FASTRTPS_DEFAULT_PROFILES_FILE='/etc/mine.xml'))
+    assert own['FASTRTPS_DEFAULT_PROFILES_FILE'] == '/etc/mine.xml'
+    # a deployment's data must leave the host: the loopback locator goes, a user's stays
+    subnet = transport_environment(dict(local, ROS_AUTOMATIC_DISCOVERY_RANGE='SUBNET'))
+    assert 'FASTRTPS_DEFAULT_PROFILES_FILE' not in subnet
+    assert transport_environment(dict(own, ROS_AUTOMATIC_DISCOVERY_RANGE='SUBNET'))[
+        'FASTRTPS_DEFAULT_PROFILES_FILE'] == '/etc/mine.xml'
+    assert 'FASTRTPS_DEFAULT_PROFILES_FILE' not in child_environment(
+        dict(local, FJ_DISCOVERY_RANGE='SUBNET'))
+    assert 'FASTRTPS_DEFAULT_PROFILES_FILE' not in transport_environment(
+        dict(local, ROS_STATIC_PEERS='10.0.0.2'))
+    env = {'PATH': os.environ['PATH'], 'HOME': os.environ.get('HOME', '/tmp')}
+    shell = ['bash', '-c', 'source scripts/env.sh && echo "[$FASTRTPS_DEFAULT_PROFILES_FILE]" '
+             '&& FJ_DISCOVERY_RANGE=SUBNET && source scripts/env.sh && '
+             'echo "[$FASTRTPS_DEFAULT_PROFILES_FILE]"']
+    done = subprocess.run(shell, cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=10, check=True)
+    assert done.stdout.split() == [f'[{LOOPBACK_PROFILE}]', '[]']
+
+
+#: One host in its own network namespace and /dev/shm: a talker at about 400 Hz and a
+#: counting listener, and the namespace's own count of received UDP datagrams around them.
+ONE_HOST = """mount -t tmpfs tmpfs /dev/shm
+ip link set lo up
+udp_in() { awk '/^Udp:/ { getline; print $2; exit }' /proc/net/snmp; }
+before=$(udp_in)
+"$PYTHON" "$PROBE" talk 3 0.002 & talker=$!
+"$PYTHON" "$PROBE" count 3
+wait "$talker"
+echo "udp $(( $(udp_in) - before ))"
+"""
+
+
+@pytest.mark.parametrize('profile', [True, False], ids=['loopback_profile', 'no_profile'])
+def test_under_localhost_the_data_goes_over_udp_with_the_loopback_profile_only(
+        tmp_path, ros_env, profile):
+    # Without the profile rmw_fastrtps puts the data on shared memory (only discovery on
+    # UDP: about 20 datagrams a second); with it every message is at least one datagram.
+    if not _namespaces_available():
+        pytest.skip('no unprivileged user and network namespaces here (unshare -rnm)')
+    script = tmp_path / 'one_host.sh'
+    script.write_text(ONE_HOST)
+    env = dict(ros_env, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHON=sys.executable,
+               PROBE=str(PROBE))
+    env.pop('FASTRTPS_DEFAULT_PROFILES_FILE', None)
+    if profile:
+        transport_environment(env)
+    done = subprocess.run(['unshare', '-rnm', 'sh', str(script)], env=env,
+                          capture_output=True, text=True, timeout=60, check=False)
+    assert done.returncode == 0, (done.stdout, done.stderr)
+    words = done.stdout.split()
+    received, datagrams = int(words[words.index('received') + 1]), int(words[-1])
+    assert received > 300, done.stdout
+    if profile:
+        assert datagrams >= received, done.stdout
+    else:
+        assert datagrams < received / 2, done.stdout
 
 
 @pytest.mark.parametrize('switch, expected', [('', 'LOCALHOST'), ('SUBNET', 'SUBNET'),

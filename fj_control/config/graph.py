@@ -172,8 +172,35 @@ class NodeLaunch:
 #: (scripts/env.sh, fj-run, fj-bench): UDP instead of Fast DDS's default shared memory, whose
 #: port of a SIGKILLed peer stalls the surviving writers for a second or more. It acts with
 #: discovery range SUBNET only: under LOCALHOST rmw_fastrtps installs shared memory + UDP
-#: itself (docs/failures.md).
+#: itself, and :data:`LOOPBACK_PROFILE` does the same job (docs/failures.md).
 FASTDDS_TRANSPORTS = 'UDPv4'
+
+#: Fast DDS profile (``FASTRTPS_DEFAULT_PROFILES_FILE``) of the graph's processes under
+#: discovery range LOCALHOST: every reader's and writer's data on UDP over the loopback
+#: address instead of the shared memory rmw_fastrtps adds there (the file says how).
+LOOPBACK_PROFILE = Path(__file__).with_name('fastdds_loopback.xml')
+
+
+def transport_environment(env: dict[str, str]) -> dict[str, str]:
+    """
+    Give ``env`` (in place) the transport of a graph process; return it.
+
+    ``FASTDDS_BUILTIN_TRANSPORTS`` = :data:`FASTDDS_TRANSPORTS` unless set. Under
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` without ``ROS_STATIC_PEERS``
+    ``FASTRTPS_DEFAULT_PROFILES_FILE`` = :data:`LOOPBACK_PROFILE` unless it names another
+    profile; otherwise that profile is removed (its loopback locator would keep the data of a
+    deployment, another range or static peers on other hosts, on this host), a profile of
+    the caller's own is kept.
+    """
+    env.setdefault('FASTDDS_BUILTIN_TRANSPORTS', FASTDDS_TRANSPORTS)
+    profile = env.get('FASTRTPS_DEFAULT_PROFILES_FILE', '')
+    if (env.get('ROS_AUTOMATIC_DISCOVERY_RANGE') == 'LOCALHOST'
+            and not env.get('ROS_STATIC_PEERS')):
+        if not profile:
+            env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(LOOPBACK_PROFILE)
+    elif profile and Path(profile).name == LOOPBACK_PROFILE.name:
+        del env['FASTRTPS_DEFAULT_PROFILES_FILE']
+    return env
 
 #: ``realtime=True``: the ``realtime.*`` values of every node (:class:`RealtimeParams`).
 #: Priority 50 is ros2_control's controller manager default; the recorder runs below the

@@ -71,7 +71,7 @@ from typing import Any
 
 import yaml
 
-from fj_control.config.graph import FASTDDS_TRANSPORTS
+from fj_control.config.graph import transport_environment
 from fj_control.config.resources import config_dir
 from fj_control.config.schema import REGISTRY
 from fj_control.config.topics import TIMED_NODES
@@ -203,7 +203,7 @@ def bench_environment(base: Mapping[str, str] | None = None) -> dict[str, str]:
     env = dict(os.environ if base is None else base)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env['RMW_IMPLEMENTATION'] = 'rmw_fastrtps_cpp'
-    env.setdefault('FASTDDS_BUILTIN_TRANSPORTS', FASTDDS_TRANSPORTS)
+    transport_environment(env)
     domain = env.get('FJ_DOMAIN_ID', '')
     env['ROS_DOMAIN_ID'] = domain if domain.isdigit() else str(os.getpid() % 100 + 1)
     env['PATH'] = os.pathsep.join([str(Path(sys.executable).parent), env.get('PATH', '')])

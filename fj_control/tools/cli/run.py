@@ -70,12 +70,12 @@ import time
 
 from fj_control.config.graph import (
     check_params,
-    FASTDDS_TRANSPORTS,
     graph,
     namespace_warnings,
     NodeLaunch,
     NodeSpec,
     parse_cpus,
+    transport_environment,
 )
 from fj_control.core.params import ParamsError
 
@@ -120,7 +120,7 @@ def child_environment(base: dict[str, str] | None = None) -> dict[str, str]:
     env = dict(os.environ if base is None else base)
     # LOCALHOST unless a deployment asks for another range (the one variable that does).
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = env.get('FJ_DISCOVERY_RANGE') or 'LOCALHOST'
-    env.setdefault('FASTDDS_BUILTIN_TRANSPORTS', FASTDDS_TRANSPORTS)
+    transport_environment(env)
     if not env.get('ROS_DOMAIN_ID'):
         env['ROS_DOMAIN_ID'] = str(os.getpid() % 100 + 1)
     env['PYTHONUNBUFFERED'] = '1'
