@@ -19,6 +19,7 @@ from catkin_pkg.package import parse_package
 import pytest
 
 import fj_control
+from fj_control.config.graph import LOOPBACK_PROFILE
 
 REPO = Path(__file__).resolve().parents[1]
 # The venv's bin directory; not resolved, since the venv's python is a symlink out of the venv.
@@ -135,6 +136,12 @@ def test_python_packages_are_installed(workspace):
         / 'site-packages'
     for package in PYTHON_PACKAGES:
         assert (site / package / '__init__.py').is_file(), package
+
+
+def test_the_loopback_profile_is_installed_next_to_the_code_that_names_it(workspace):
+    site = workspace.prefix / 'lib' / f'python{sys.version_info[0]}.{sys.version_info[1]}' \
+        / 'site-packages'
+    assert (site / 'fj_control' / 'config' / LOOPBACK_PROFILE.name).is_file()
 
 
 def test_sourced_workspace_imports_the_installed_code(workspace):
