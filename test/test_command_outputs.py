@@ -135,6 +135,9 @@ def test_every_step_is_one_performance_row_and_float64_copies_only_when_asked(ro
         sent = capture(node)
         batches = []
         node.performance.pub.publish = batches.append
+        # No batch by the steady clock before the flush, however slow these steps run (a
+        # stall of 0.1 s here sent a batch of one row once); test_health tests the period.
+        node.performance.publish_period = math.inf
         copies = {name: [] for name in node.telemetry}
         for name, pub in node.telemetry.items():
             pub.publish = copies[name].append
@@ -147,7 +150,7 @@ def test_every_step_is_one_performance_row_and_float64_copies_only_when_asked(ro
             ctl = node.controller
             expected.append([stamp * 1e-9, ctl.error, ctl.bound, ctl.transformed_error,
                              ctl.widened_bound, sent['float64'][-1].data])
-        assert not batches  # telemetry_period (0.1 s) has not passed: nothing sent yet
+        assert not batches
         assert node.performance.flush() and not node.performance.flush()
         assert len(batches) == 1
         msg = batches[0]
