@@ -13,6 +13,8 @@ import ctypes
 import errno
 import gc
 import os
+import subprocess
+import sys
 import weakref
 
 import pytest
@@ -377,3 +379,34 @@ def test_the_hog_ends_by_itself_and_can_be_stopped():
     long = bench.start_hog(2, 600.0)
     bench.stop_hog(long)
     assert all(p.returncode is not None for p in long)
+
+
+#: A process of one managed node whose real-time start is replaced by a recorder that also
+#: ends the run (SIGINT, which spin_nodes handles): prints the order of the two start-up steps.
+ORDER_PROBE = """
+import os, signal, sys
+from fj_control.ros import realtime, runtime
+from fj_control.ros.base import ManagedNode
+from fj_control.ros.trajectory_node import TrajectoryNode
+order = []
+configure_and_activate = ManagedNode.start
+def start(self):
+    done = configure_and_activate(self)
+    order.append('started' if done else 'refused')
+    return done
+def start_realtime(params, logger):
+    order.append('realtime')
+    os.kill(os.getpid(), signal.SIGINT)
+ManagedNode.start = start
+realtime.start = start_realtime
+code = runtime.spin_nodes([TrajectoryNode], sys.argv)
+print('order', ','.join(order), 'code', code, flush=True)
+"""
+
+
+def test_a_node_is_configured_and_activated_before_the_realtime_options(ros_env):
+    # At SCHED_FIFO the start-up work of a (re)started node held a CPU from the running
+    # graph's loops of equal priority: their joint states went stale (docs/performance.md).
+    done = subprocess.run([sys.executable, '-c', ORDER_PROBE], env=ros_env,
+                          capture_output=True, text=True, timeout=60, check=False)
+    assert 'order started,realtime code 0' in done.stdout, (done.stdout, done.stderr)

@@ -181,9 +181,9 @@ def spin_nodes(node_classes: Sequence[type], argv: Sequence[str],
     with ``end_time``) ends the run when it completes. :class:`StartupError` is logged as one
     fatal line and gives exit code 1. ``node.report()``, if a node has one, returns a summary
     that is logged at the end. ``prepare(nodes)`` runs once they all exist, before spinning;
-    then the first node's ``realtime.*`` options are applied to the process
-    (:func:`start_realtime`), and the managed nodes whose ``autostart`` is on are configured
-    and activated (:func:`autostart`).
+    then the managed nodes whose ``autostart`` is on are configured and activated
+    (:func:`autostart`), and then the first node's ``realtime.*`` options are applied to the
+    process (:func:`start_realtime`).
     """
     rclpy.init(args=list(argv), signal_handler_options=SignalHandlerOptions.NO)
     stop = _Stop()
@@ -203,8 +203,10 @@ def spin_nodes(node_classes: Sequence[type], argv: Sequence[str],
         executor = make_executor(nodes[0])
         for node in nodes:
             executor.add_node(node)
-        idle = start_realtime(ours)
+        # Configure and activate first, at the ordinary policy: that work at SCHED_FIFO would
+        # hold a CPU from the running graph's loops of equal priority whenever a node starts.
         autostart(ours)
+        idle = start_realtime(ours)
         while stop.signal is None and rclpy.ok() and not any(d.done() for d in done):
             executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
             if idle is not None:
