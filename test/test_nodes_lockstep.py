@@ -6,10 +6,11 @@ and trajectory as separate processes (and, with ``--composed``, in one container
 the test node records ``joint_states`` (stamped: the
 measured state and the torque applied, so every output of every node in the loop) and the
 controller's performance rows (each step's error).
-Every one of the 1001 steps must agree with :class:`fj_control.sim.offline.ClosedLoop` on the
-same params file within 1e-9 rad (float64 over CDR is exact, and the nodes call the core in the
-offline order with the same numbers, so the difference is expected to be exactly 0), and two
-runs must be identical. The test's reader loses nothing: lockstep writers keep all samples
+Every one of the 1001 steps must equal :class:`fj_control.sim.offline.ClosedLoop` on the
+same params file bit for bit (float64 over CDR is exact, and the nodes call the core in the
+offline order with the same numbers). So every run repeats every other: the run of the
+separate processes and the composed one are two runs of one deterministic function, and no
+second run of each is made. The test's reader loses nothing: lockstep writers keep all samples
 until every reliable reader has them (fj_control.ros.endpoints.publisher), so a reader that
 falls behind slows the steps instead.
 """
@@ -30,7 +31,6 @@ ROOT = Path(__file__).resolve().parents[1]
 PARAMS = [str(ROOT / 'config' / 'default.yaml')]
 DURATION = 1.0
 RUN_TIMEOUT_S = 60.0
-TOLERANCE_RAD = 1e-9
 
 
 @pytest.fixture(scope='module')
@@ -97,7 +97,7 @@ def _steps_per_s(output):
 
 
 @pytest.mark.parametrize('composed', [False, True], ids=['processes', 'composed'])
-def test_lockstep_matches_offline_and_repeats_bit_for_bit(ros_env, offline, composed):
+def test_lockstep_equals_offline_bit_for_bit(ros_env, offline, composed):
     first, out1 = lockstep_run(ros_env, composed)
     s = offline.signals
     expected = {'q': s['measured_link_angle'], 'theta': s['measured_motor_angle'],
@@ -117,12 +117,6 @@ def test_lockstep_matches_offline_and_repeats_bit_for_bit(ros_env, offline, comp
     print(f'\nlockstep vs offline over {n} steps: max |tracking error difference| '
           f'{worst:.3g} rad (from joint_states), {worst_te:.3g} rad (controller '
           f'tracking_error); {_steps_per_s(out1)} steps/s')
-    assert worst <= TOLERANCE_RAD and worst_te <= TOLERANCE_RAD
+    assert worst == 0.0 and worst_te == 0.0
     for name, values in expected.items():
-        np.testing.assert_allclose(first[name], values, rtol=0, atol=TOLERANCE_RAD,
-                                   err_msg=name)
-
-    second, out2 = lockstep_run(ros_env, composed)
-    print(f'second run: {_steps_per_s(out2)} steps/s')
-    for name in first:
-        assert np.array_equal(first[name], second[name]), f'{name} differs between runs'
+        np.testing.assert_array_equal(first[name], values, err_msg=name)
