@@ -410,3 +410,33 @@ def test_a_node_is_configured_and_activated_before_the_realtime_options(ros_env)
     done = subprocess.run([sys.executable, '-c', ORDER_PROBE], env=ros_env,
                           capture_output=True, text=True, timeout=60, check=False)
     assert 'order started,realtime code 0' in done.stdout, (done.stdout, done.stderr)
+
+
+@pytest.mark.parametrize('runtime, period, expected', [
+    ('950000\n', '1000000\n', 'kernel RT throttling at 95% (real-time threads stop for 50 ms '
+                              'of every 1000 ms once they used the rest)'),
+    ('-1\n', '1000000\n', ''),  # throttling off
+    ('garbage', '1000000', ''),
+    (None, None, ''),  # not Linux, or no /proc
+])
+def test_rt_throttling_is_described_from_the_kernel_files(tmp_path, monkeypatch, runtime,
+                                                          period, expected):
+    for name, text in (('runtime', runtime), ('period', period)):
+        path = tmp_path / name
+        if text is not None:
+            path.write_text(text)
+        monkeypatch.setattr(realtime, f'RT_{name.upper()}_FILE', str(path))
+    assert realtime.rt_throttling() == expected
+
+
+def test_the_throttling_is_named_only_with_a_real_time_policy_in_force(monkeypatch, gc_state):
+    monkeypatch.setattr(realtime, 'rt_throttling', lambda: 'kernel RT throttling at 95%')
+    FakeOs(monkeypatch)
+    log = Logger()
+    realtime.start(RealtimeParams(policy='fifo'), log)
+    assert ('info', 'real-time options: SCHED_FIFO priority 50; kernel RT throttling at 95%'
+            ) in log.lines
+    FakeOs(monkeypatch, refuse={'policy'})
+    log = Logger()
+    realtime.start(RealtimeParams(policy='fifo', gc='freeze'), log)
+    assert ('info', 'real-time options: gc freeze') in log.lines

@@ -47,6 +47,9 @@ IDLE_GC_PERIOD_S = 0.1
 #: would otherwise stay.
 IDLE_GC_OLDER_EVERY = 10
 IDLE_GC_FULL_EVERY = 600
+#: The kernel's real-time throttling: the share of each period real-time threads may run.
+RT_RUNTIME_FILE = '/proc/sys/kernel/sched_rt_runtime_us'
+RT_PERIOD_FILE = '/proc/sys/kernel/sched_rt_period_us'
 
 
 @dataclass(frozen=True)
@@ -193,12 +196,35 @@ class IdleCollector:
         return generation
 
 
+def rt_throttling() -> str:
+    """
+    Describe the kernel's real-time throttling in force, or return ``''`` (off or unknown).
+
+    Once the real-time threads of the machine have run ``sched_rt_runtime_us`` within a
+    ``sched_rt_period_us`` they are all stopped for the rest of it: a loop that needs more
+    than that share of the CPU stalls once per period (docs/performance.md).
+    """
+    try:
+        with open(RT_RUNTIME_FILE) as f:
+            runtime = int(f.read())
+        with open(RT_PERIOD_FILE) as f:
+            period = int(f.read())
+    except (OSError, ValueError):
+        return ''
+    if runtime < 0 or period <= 0:
+        return ''
+    return (f'kernel RT throttling at {runtime / period:.0%} (real-time threads stop for '
+            f'{(period - runtime) / 1000:g} ms of every {period / 1000:g} ms once they used '
+            'the rest)')
+
+
 def start(params: RealtimeParams, logger: Any) -> IdleCollector | None:
     """
     Apply ``params`` to this process and log the outcome; return the idle collector, if any.
 
     One warning per refused request, naming it and the error, and one info line naming what
-    is in force (none when nothing was asked). The collector is returned for ``gc =
+    is in force (none when nothing was asked), with the kernel's real-time throttling when a
+    real-time policy is (:func:`rt_throttling`). The collector is returned for ``gc =
     manual`` only; the spin loop must then call it between callbacks.
     """
     refused = apply_realtime(params)
@@ -206,5 +232,8 @@ def start(params: RealtimeParams, logger: Any) -> IdleCollector | None:
         logger.warning(f'real-time option refused: {refusal}; running without it')
     applied = describe(params, refused)
     if applied:
-        logger.info(f'real-time options: {applied}')
+        failed = {r.option for r in refused}
+        throttling = rt_throttling() if (params.policy in POLICIES
+                                         and 'policy' not in failed) else ''
+        logger.info(f'real-time options: {applied}' + (f'; {throttling}' if throttling else ''))
     return IdleCollector() if params.gc == 'manual' else None
