@@ -135,9 +135,7 @@ def test_every_step_is_one_performance_row_and_float64_copies_only_when_asked(ro
         sent = capture(node)
         batches = []
         node.performance.pub.publish = batches.append
-        # No batch by the steady clock before the flush, however slow these steps run (a
-        # stall of 0.1 s here sent a batch of one row once); test_health tests the period.
-        node.performance.publish_period = math.inf
+        # The batches go out from the node's timer, which this test does not spin.
         copies = {name: [] for name in node.telemetry}
         for name, pub in node.telemetry.items():
             pub.publish = copies[name].append

@@ -15,6 +15,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 import numpy as np
 import pytest
 import rclpy
+from rclpy.clock import ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -98,7 +99,10 @@ def test_batch_layout_is_row_major_with_one_row_per_mark(node, clock):
         timing.add(age, latency)
         expected.append([clock.now + 1e6, clock.now - last if last else TICK, age, latency])
         last = clock.now
-    assert capture.messages, 'no batch within 200 marks of up to 3 ticks, batch 128 ticks'
+        if k % 64 == 63:
+            timing.flush()  # the timer's callback, between two periods' work
+    timing.flush()
+    assert len(capture.messages) == 4
     published = 0
     for msg in capture.messages:
         sample, column = msg.layout.dim
@@ -113,23 +117,21 @@ def test_batch_layout_is_row_major_with_one_row_per_mark(node, clock):
     assert timing.batches == len(capture.messages)
 
 
-def test_batches_every_telemetry_period(node, clock):
+def test_batches_go_out_from_a_steady_timer_of_the_telemetry_period_only(node, clock):
     timing, capture = timing_of(node)
-    start = clock.now
-    publish_times = []
+    # The node's timer (spun by its executor between callbacks) publishes; its clock is
+    # the steady one, whatever the node's (simulated time in lockstep).
+    assert timing.timer.timer_period_ns == round(BATCH * 1e9)
+    assert timing.timer.clock.clock_type == ClockType.STEADY_TIME
+    assert timing.timer.callback == timing.flush
     for _ in range(1000):
         clock.now += TICK
-        before = len(capture.messages)
         timing.mark()
         timing.add(0.0, 0.0)
-        if len(capture.messages) > before:
-            publish_times.append(clock.now)
-    # A batch goes out at the first mark at least BATCH after the previous one (or after
-    # construction): here exactly every 128 ticks, 1000 // 128 of them.
-    assert publish_times == [start + BATCH * (i + 1) for i in range(1000 // 128)]
-    sizes = [m.layout.dim[0].size for m in capture.messages]
-    # The first batch has the 127 rows marked before the 128th tick, every later one 128.
-    assert sizes == [127] + [128] * (len(sizes) - 1)
+    # Rows alone publish nothing, however long they span: no period's work is delayed.
+    assert not capture.messages
+    assert timing.flush() and not timing.flush()
+    assert [m.layout.dim[0].size for m in capture.messages] == [1000]
 
 
 def test_incomplete_row_is_nan_padded(node, clock):
@@ -142,8 +144,9 @@ def test_incomplete_row_is_nan_padded(node, clock):
     timing.add(0.75)            # latency missing: the work was abandoned after the age
     clock.now += TICK
     timing.mark()               # nothing added at all
-    clock.now += BATCH
+    clock.now += TICK
     timing.mark()
+    timing.flush()
     rows = rows_of(capture.messages[-1])
     assert rows.shape == (3, 4)
     np.testing.assert_array_equal(rows[0, 2:], [0.5, 0.25])
@@ -158,6 +161,7 @@ def test_lockstep_rows_have_time_and_period_only(node, clock):
     for _ in range(130):
         clock.now += TICK
         timing.mark()
+    timing.flush()
     msg = capture.messages[-1]
     assert msg.layout.dim[1].label == 'time,period' and msg.layout.dim[1].size == 2
     np.testing.assert_array_equal(rows_of(msg)[:, 1], TICK)
@@ -166,17 +170,19 @@ def test_lockstep_rows_have_time_and_period_only(node, clock):
 def test_window_returns_published_rows_once(node, clock):
     timing, capture = timing_of(node)
     assert timing.window().shape == (0, 4)
-    for _ in range(300):
+    for k in range(300):
         clock.now += TICK
         timing.mark()
         timing.add(1.0, 2.0)
+        if k % 128 == 127:
+            timing.flush()
     published = np.concatenate([rows_of(m) for m in capture.messages])
+    assert published.shape == (256, 4)
     np.testing.assert_array_equal(timing.window(), published)
     # Forgotten: the next window has only what was published since.
     assert timing.window().shape == (0, 4)
-    clock.now += BATCH
-    timing.mark()
-    assert timing.window().shape[0] == capture.messages[-1].layout.dim[0].size > 0
+    timing.flush()
+    assert timing.window().shape[0] == capture.messages[-1].layout.dim[0].size == 44
 
 
 # --- window_stats -------------------------------------------------------------------------
@@ -222,6 +228,7 @@ def run_periods(clock, timing, period, n):
         clock.now += period
         timing.mark()
         timing.add(0.0, 0.0)
+    timing.flush()
 
 
 def status_of(capture):
@@ -271,6 +278,7 @@ def test_diagnostics_warn_on_late_share(node, clock):
     for k in range(600):
         clock.now += TICK * (2 if k % 50 == 0 else 1)
         timing.mark()
+    timing.flush()
     diag.publish()
     status, _ = status_of(capture)
     assert status.level == DiagnosticStatus.WARN and 'late' in status.message

@@ -6,7 +6,8 @@ What every node reports about itself: loop timing (``~/loop_timing``) and ``/dia
   in batches every ``telemetry_period`` as ``std_msgs/Float64MultiArray``: one message per
   batch instead of one per period and column, so that the telemetry costs the nodes and the
   recorder about 1 % of the graph's messages. Recording a row is a few list appends; the
-  batch is published from the period that fills it, without a timer of its own.
+  batch is published by a steady-clock timer between the loop's callbacks, so a batch never
+  delays the publication of the period that completes it.
 - :class:`RowBatches` does the same for other rows: the controller's per-step telemetry
   (``~/performance``: error, bounds, torque of each step answered) and the simulated plant's
   true disturbances (``~/disturbance_true``).
@@ -72,24 +73,24 @@ class RowBatches:
     Rows of telemetry published in batches as ``std_msgs/Float64MultiArray`` on ``topic``.
 
     dim[0] is ``sample`` (the rows), dim[1] the columns, its label the column names joined
-    by commas. A batch goes out from the call that finds ``period`` s (steady clock) passed
-    since the last one, without a timer of its own; :meth:`flush` sends the rest.
+    by commas. :meth:`row` only appends; the complete rows go out every ``period`` s from a
+    steady-clock timer of the node's (:meth:`flush` is its callback), so between the loop's
+    callbacks, never inside one before its time-critical publication. :meth:`flush` also
+    sends the rest at shutdown.
     """
 
     def __init__(self, node: Node, topic: str, columns: Sequence[str], period: float):
         self.columns = tuple(columns)
         self.width = len(self.columns)
-        self.publish_period = period
         self.pub = node.create_publisher(Float64MultiArray, topic, _qos(10),
                                          qos_overriding_options=OVERRIDES)
         self._data: list[float] = []
-        self._last_publish = time.monotonic()
         self.batches = 0
+        # Steady clock, as the diagnostics: batches keep their period in lockstep too.
+        self.timer = node.create_timer(period, self.flush,
+                                       clock=Clock(clock_type=ClockType.STEADY_TIME))
 
-    def _due(self, now: float) -> bool:
-        return now - self._last_publish >= self.publish_period and bool(self._data)
-
-    def _publish(self, now: float) -> list[float]:
+    def _publish(self) -> list[float]:
         """Publish the complete rows; return them."""
         data = self._data
         rows = len(data) // self.width
@@ -103,21 +104,17 @@ class RowBatches:
         self.pub.publish(msg)
         self.batches += 1
         self._data = data[rows * self.width:]
-        self._last_publish = now
         return complete
 
     def row(self, *values: float) -> None:
-        """Append one row (the columns in order), publishing the batch before it when due."""
-        now = time.monotonic()
-        if self._due(now):
-            self._publish(now)
+        """Append one row (the columns in order)."""
         self._data.extend(values)
 
     def flush(self) -> bool:
-        """Publish the rows not yet published (at shutdown); return whether there were any."""
+        """Publish the complete rows not yet published; return whether there were any."""
         if len(self._data) < self.width:
             return False
-        self._publish(time.monotonic())
+        self._publish()
         return True
 
 
@@ -148,9 +145,6 @@ class LoopTiming(RowBatches):
             # The previous row was not completed (its work was abandoned): pad it so that
             # rows stay aligned; NaN marks the missing measurement.
             data.extend([float('nan')] * (self.width - len(data) % self.width))
-        if self._due(now):
-            self._publish(now)
-            data = self._data
         last = self._last_mark
         data.append(time.time())
         data.append(now - last if last is not None else self.nominal_period)
@@ -161,8 +155,8 @@ class LoopTiming(RowBatches):
         """Append the rest of the current row (input age, latency)."""
         self._data.extend(values)
 
-    def _publish(self, now: float) -> list[float]:
-        complete = super()._publish(now)
+    def _publish(self) -> list[float]:
+        complete = super()._publish()
         self._window.extend(complete)
         return complete
 
