@@ -11,7 +11,9 @@ The closed loop offline (fj_control.sim.offline): the key requirements, 10 s run
   the law's error starts at 0 and the start-up torque is what the blended reference needs,
   not the kilonewton-metres the same start asks for without the blend;
 - a 50 ms stall of the controller in the start transient (the wall-clock physics going on
-  with the torque held) is re-entered: the error is inside rho_inf again by T1 after it.
+  with the torque held) is re-entered: the error is inside rho_inf again by T1 after it;
+- a re-activation (the hold, then a reset from the measurement) near the reference peaks
+  within 1.5x the steady state, one behind a moving sin 2t at several times it.
 """
 
 import dataclasses
@@ -224,3 +226,59 @@ def test_a_stall_in_the_start_transient_is_re_entered(start):
     late = t >= start + duration + 0.6
     assert e[late].max() < rho_inf, e[late].max()
     assert np.abs(tau[late]).max() < 0.5 * limit
+
+
+def _reactivation_peaks(files, off_s, at_s=3.0):
+    """
+    Run the default to ``at_s``, hold (the fault reaction) for ``off_s``, re-activate.
+
+    What a deactivation and activation do to the core (fj_control.ros.controller_node): the
+    hold engaged on the last sample, then ``reset`` from the measurement, a bumpless start.
+    Return (steady peak |tau| over [1 s, at_s), peak |tau| within T1 of the re-activation).
+    """
+    loop = closed_loop([DEFAULT, *files])
+    plant, sensors, est, traj, ctl = (loop.plant, loop.sensors, loop.estimator,
+                                      loop.trajectory, loop.controller)
+    t1 = ctl.performance.settling_time
+    n = int(round((at_s + off_s + t1 + 0.5) / loop.dt))
+    times, torques = np.empty(n), np.empty(n)
+    held = restarted = False
+    for k in range(n):
+        t = k * loop.dt
+        meas = sensors.measure(plant.state, loop.dt)
+        ref = traj.evaluate(t)
+        estimate = est.step(dt=loop.dt, measurement=meas, applied_torque=plant.applied_torque)
+        if at_s <= t < at_s + off_s:
+            if not held:
+                ctl.fault_reaction.engage(meas, estimate)
+                held = True
+            tau = ctl.fault_reaction.torque(meas)
+        else:
+            if held and not restarted:
+                ctl.reset(meas)
+                restarted, on = True, t
+            tau = ctl.step(t=t, dt=loop.dt, measurement=meas, reference=ref,
+                           disturbance=estimate)
+        times[k], torques[k] = t, abs(tau)
+        plant.step(tau, loop.dt)
+    steady = torques[(times >= 1.0) & (times < at_s)].max()
+    return steady, torques[(times >= on) & (times < on + t1)].max()
+
+
+@pytest.mark.parametrize('scenario, off_s', [('step', 0.5), ('step', 0.02), ('sine', 0.002)])
+def test_a_re_activation_near_the_reference_costs_no_more_than_the_steady_state(scenario,
+                                                                                 off_s):
+    # Requirement (issue 13): a re-activation after a fault without a torque jump, its peak
+    # within 1.5x the steady peak. Met where the joint is near y_d when control resumes (a
+    # held set point, or a fault of a couple of periods); on sin 2t after a longer fault the
+    # held joint is behind a moving y_d, and catching up within T1 costs what the start from
+    # rest costs (docs/graph.md, "Lifecycle").
+    steady, peak = _reactivation_peaks(SCENARIOS[scenario], off_s)
+    assert peak <= 1.5 * steady, (steady, peak)
+
+
+def test_a_re_activation_behind_a_moving_reference_costs_more():
+    # The other side of the previous test, so that it cannot pass for a trivial reason
+    # (a re-activation that never happens, a peak window that misses it).
+    steady, peak = _reactivation_peaks(SCENARIOS['sine'], 0.1)
+    assert peak > 3.0 * steady, (steady, peak)
