@@ -7,8 +7,10 @@ hand-made analysis, CPU report and recording record whose answers are known.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+from pathlib import Path
 import re
 import time
 
@@ -216,3 +218,32 @@ def test_live_figures_count_the_runs_and_compare_the_targets():
     restarts = figures['restarts (all) / of them after a stall, faults (total)']
     assert restarts.value == '2 / 2 / 0'
     assert figures['controller rate min / max, Hz'].value == '950 / 990'
+
+
+def test_lockstep_runs_each_layout_without_and_with_the_realtime_options(monkeypatch, tmp_path):
+    # fj-run is not started: each command is recorded and answered by a fake bag whose
+    # analysed plant rate is known, so that the labels, the flags and the targets are checked.
+    commands = []
+
+    def fake_run(cmd, env, log, timeout):
+        commands.append(cmd)
+        record = Path(cmd[cmd.index('--record') + 1])
+        record.mkdir(parents=True)
+        (record / 'metadata.yaml').write_text('{}')
+        return 0
+
+    rates = iter([700.0, 1600.0, 1600.0, 2600.0])
+
+    class Analysis:
+        def __init__(self, path):
+            self.results = {'loop_timing': {'plant': {'rate_hz': next(rates)}},
+                            'metrics': {'bound_held': True}}
+
+    monkeypatch.setattr(bench, '_run', fake_run)
+    monkeypatch.setattr('fj_control.tools.analyze.analyze_bag', Analysis)
+    figures = bench.bench_lockstep(argparse.Namespace(lockstep_duration=5.0))
+    flags = [('--composed' in c, '--realtime' in c) for c in commands]
+    assert flags == [(False, False), (True, False), (False, True), (True, True)]
+    rate = {f.section: (f.value, f.ok) for f in figures if f.name.startswith('steps per second')}
+    assert rate == {'lockstep': (700.0, False), 'lockstep composed': (1600.0, False),
+                    'lockstep rt': (1600.0, True), 'lockstep composed rt': (2600.0, True)}

@@ -539,14 +539,21 @@ def bench_graph(args: argparse.Namespace) -> list[Figure]:
     return side_by_side(runs)
 
 
-def _lockstep_run(args: argparse.Namespace, composed: bool, tmp: Path) -> list[Figure]:
-    label = 'lockstep composed' if composed else 'lockstep'
+#: Steps per second of a recorded lockstep run: issue 14's targets, separate / composed.
+LOCKSTEP_TARGETS = {False: 1500.0, True: 2500.0}
+
+
+def _lockstep_run(args: argparse.Namespace, composed: bool, realtime: bool, tmp: Path
+                  ) -> list[Figure]:
+    label = ' '.join(['lockstep', *(['composed'] if composed else []),
+                      *(['rt'] if realtime else [])])
     record = tmp / label.replace(' ', '-')
     log = tmp / f'{record.name}.log'
     start = time.perf_counter()
     status = _run(_module('fj_control.tools.cli.run', str(config_dir() / 'default.yaml'),
                           '--lockstep', '--duration', f'{args.lockstep_duration:g}',
-                          '--record', str(record), *(('--composed',) if composed else ())),
+                          '--record', str(record), *(('--composed',) if composed else ()),
+                          *(('--realtime',) if realtime else ())),
                   bench_environment(), log, args.lockstep_duration * 10 + 180)
     wall = time.perf_counter() - start
     if status != 0 or not (record / 'metadata.yaml').is_file():
@@ -555,16 +562,18 @@ def _lockstep_run(args: argparse.Namespace, composed: bool, tmp: Path) -> list[F
     results = analyze_bag(record).results
     rate = (results.get('loop_timing') or {}).get('plant', {}).get('rate_hz')
     steps = int(round(args.lockstep_duration * 1000)) + 1
-    return [figure(label, 'steps per second (plant loop_timing)', rate, '>=', 1500.0),
+    return [figure(label, 'steps per second (plant loop_timing)', rate, '>=',
+                   LOCKSTEP_TARGETS[composed]),
             figure(label, f'fj-run wall time for {steps} steps incl. start-up, s', wall),
             figure(label, 'bound held', results['metrics'].get('bound_held'))]
 
 
 @section('lockstep')
 def bench_lockstep(args: argparse.Namespace) -> list[Figure]:
-    """Measure the steps per second of a recorded lockstep run, separate and composed."""
+    """Measure the steps per second of a recorded lockstep run: separate, composed, RT off/on."""
     with tempfile.TemporaryDirectory(prefix='fj-bench-') as tmp:
-        return side_by_side({c: _lockstep_run(args, c, Path(tmp)) for c in (False, True)})
+        return side_by_side({f'{c} {rt}': _lockstep_run(args, c, rt, Path(tmp))
+                             for rt in (False, True) for c in (False, True)})
 
 
 # -- live: the hardware-grade default, free-running, many times ------------------------------
