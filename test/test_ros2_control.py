@@ -116,6 +116,11 @@ def test_a_ros2_control_driver_is_controlled_and_zeroed_when_the_controller_dies
         assert judged, 'rho never stayed at rho_inf for AT_INF_S'
         end = time.monotonic()
         commands = [m for t, m in rec.get('/effort_controller/commands') if t > end - 1.0]
+        # This reader must hear the watchdog's zeros: both writers of the topic matched to it
+        # before the kill (a stretch reached early can come before discovery has matched the
+        # watchdog's writer to this reader, which then receives none of its zeros).
+        assert wait_until(lambda: rec.matched('/effort_controller/commands') >= 2, 30.0), \
+            '\n'.join(p.output for p in procs)
         killed_ns = time.time_ns()
         controller.proc.kill()
         # The driver runs on until ZERO_HELD_S past the zero's deadline.
