@@ -614,10 +614,10 @@ def live_verdict(series: Mapping[str, Any], torque_limit: float, final_bound: fl
             'max_abs_error': float(np.max(np.abs(error))) if error.size else None}
 
 
-def _live_run(args: argparse.Namespace, tmp: Path, k: int, hog: int) -> dict[str, Any]:
+def _live_run(args: argparse.Namespace, tmp: Path, k: int, hog: int,
+              torque_limit: float, final_bound: float) -> dict[str, Any]:
     """One recorded ``fj-run --realtime`` of the default; its verdict and counters."""
     from fj_control.bag import open_bag
-    from fj_control.config.schema import load_node
     from fj_control.tools.analyze import analyze_bag
 
     files = graph_files(args.live_params)
@@ -633,10 +633,8 @@ def _live_run(args: argparse.Namespace, tmp: Path, k: int, hog: int) -> dict[str
     out: dict[str, Any] = {'run': name, 'status': status}
     if not (record / 'metadata.yaml').is_file():
         return out
-    ctl = load_node(files, 'controller')
     analysis = analyze_bag(record)
-    out.update(live_verdict(analysis.series, ctl['controller'].torque_limit,
-                            ctl['performance'].final_bound))
+    out.update(live_verdict(analysis.series, torque_limit, final_bound))
     diag = next((d for n, d in analysis.results.get('diagnostics', {}).items()
                  if n.endswith('/controller')), {})
     values = diag.get('values', {})
@@ -689,13 +687,15 @@ def bench_live(args: argparse.Namespace) -> list[Figure]:
     """Run the default free-running graph many times, idle and beside the hog; judge each."""
     from fj_control.config.schema import load_node
 
-    limit = load_node(graph_files(args.live_params), 'controller')['controller'].torque_limit
+    ctl = load_node(graph_files(args.live_params), 'controller')
+    limit, final = ctl['controller'].torque_limit, ctl['performance'].final_bound
     keep = Path(args.keep) if args.keep else None
     with tempfile.TemporaryDirectory(prefix='fj-bench-') as tmp:
         base = keep or Path(tmp)
         base.mkdir(parents=True, exist_ok=True)
-        idle = [_live_run(args, base, k, 0) for k in range(args.live_runs)]
-        hog = [_live_run(args, base, k, args.graph_hog) for k in range(args.live_hog_runs)]
+        idle = [_live_run(args, base, k, 0, limit, final) for k in range(args.live_runs)]
+        hog = [_live_run(args, base, k, args.graph_hog, limit, final)
+               for k in range(args.live_hog_runs)]
     for r in idle + hog:
         print(f'  {json.dumps(r)}', flush=True)
     return (live_figures('live', idle, args.live_runs, limit, True)
