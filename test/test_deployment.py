@@ -172,7 +172,7 @@ echo "udp $(( $(udp_in) - before ))"
 def test_under_localhost_the_data_goes_over_udp_with_the_loopback_profile_only(
         tmp_path, ros_env, profile):
     # Without the profile rmw_fastrtps puts the data on shared memory (only discovery on
-    # UDP: about 20 datagrams a second); with it every message is at least one datagram.
+    # UDP, docs/failures.md has the counts); with it every message is at least one datagram.
     if not _namespaces_available():
         pytest.skip('no unprivileged user and network namespaces here (unshare -rnm)')
     script = tmp_path / 'one_host.sh'
