@@ -12,8 +12,9 @@ let them find each other:
 - LOCALHOST with ROS_STATIC_PEERS naming the other host (on one side is enough): found
   through the static peer, with automatic discovery still on localhost only;
 - SUBNET: found by multicast over the link;
-- OFF: not found even with static peers (rmw_fastrtps caps a participant at itself, so the
-  Jazzy range OFF cannot be combined with static peers; docs/deployment.md says so).
+- OFF: not found even with static peers (ROS 2's definition: static peers connect only
+  where the range is not OFF, and rmw_fastrtps caps an OFF participant at itself;
+  docs/deployment.md).
 
 Plus the one variable that switches the scripts (scripts/env.sh, fj-run) for a deployment.
 """

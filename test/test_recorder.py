@@ -45,11 +45,18 @@ PUBLISHER = textwrap.dedent("""
 
     rate, duration, linger = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
     sim_clock = sys.argv[4] == 'clock'  # publish /clock = the stamp before each message
+    # History: 10, or the graph's own publisher QoS ('contract', fj_control.ros.endpoints).
+    history = sys.argv[5] if len(sys.argv) > 5 else '10'
+    if history == 'contract':
+        from fj_control.ros.endpoints import qos
+        js_qos, tc_qos = qos('joint_states'), qos('torque_command')
+    else:
+        js_qos = tc_qos = int(history)
     rclpy.init()
     node = rclpy.create_node('fj_test_publisher')
     node.declare_parameter('answer', 42)
-    js = node.create_publisher(JointState, 'joint_states', 10)
-    tc = node.create_publisher(Float64, 'torque_command', 10)
+    js = node.create_publisher(JointState, 'joint_states', js_qos)
+    tc = node.create_publisher(Float64, 'torque_command', tc_qos)
     if sim_clock:
         from rosgraph_msgs.msg import Clock
         clock = node.create_publisher(Clock, '/clock', 10)
@@ -112,9 +119,9 @@ def _recorder(env, params_file, *extra):
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=REPO)
 
 
-def _publisher(env, duration=RUN_S, linger=1.0, clock=False):
+def _publisher(env, duration=RUN_S, linger=1.0, clock=False, history='10'):
     return subprocess.Popen([sys.executable, '-c', PUBLISHER, str(RATE_HZ), str(duration),
-                             str(linger), 'clock' if clock else 'wall'],
+                             str(linger), 'clock' if clock else 'wall', history],
                             stdout=subprocess.PIPE, text=True, env=env)
 
 
@@ -310,6 +317,49 @@ def test_sigkill_loses_at_most_about_a_second(tmp_path, ros_env):
     assert [m.publish_time_ns for m in joints] == [STAMP0_NS + i * 1_000_000
                                                    for i in range(len(joints))]
     assert joints[-1].message.position == _expected_joint_state(len(joints) - 1)[0]
+
+
+#: How long the stalled recorder is stopped: 500 samples per topic at 1 kHz, half the
+#: graph's publisher history (WRITER_HISTORY), and far more than the recorder's UDP socket
+#: buffer holds (the kernel's default 212,992 bytes, charged at about 1 KB per small
+#: datagram: a few hundred of the 1,000 datagrams the stall leaves unread).
+STALL_S = 0.5
+
+
+@pytest.mark.parametrize('history', ['contract', '10'])
+def test_a_stalled_recorder_loses_nothing_the_publishers_history_holds(tmp_path, ros_env,
+                                                                      history):
+    # The recorder subscribes reliable; what it misses while it does not run (SIGSTOP: a
+    # scheduling stall of the whole process, DDS threads included) is repaired from the
+    # publisher's history. With the graph's publisher QoS (WRITER_HISTORY samples) every
+    # joint state is in the bag; with a history of 10, as before, the stall's samples are
+    # lost, which shows that the stall is long enough to matter.
+    bag_dir = tmp_path / 'stalled'
+    env = _env(ros_env)
+    publisher = _publisher(env, duration=2.0, history=history)
+    recorder = _recorder(env, _params_file(tmp_path, bag_dir))
+    try:
+        start = _read_json(publisher, 60)['start']
+        time.sleep(max(0.0, start + 0.5 - time.monotonic()))
+        os.kill(recorder.pid, signal.SIGSTOP)
+        time.sleep(STALL_S)
+        os.kill(recorder.pid, signal.SIGCONT)
+        published = _read_json(publisher, 30)['published']
+        publisher.wait(timeout=30)
+        log = _stop(recorder, signal.SIGINT)
+    finally:
+        for proc in (publisher, recorder):
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGCONT)
+                proc.kill()
+    assert recorder.returncode == 0, log
+    with open_bag(bag_dir) as bag:
+        stamps = [m.publish_time_ns for m in bag.messages('/joint_states')]
+    expected = [STAMP0_NS + i * 1_000_000 for i in range(published)]
+    if history == 'contract':
+        assert stamps == expected, (len(stamps), published, log)
+    else:
+        assert len(stamps) < published - STALL_S * RATE_HZ / 2, (len(stamps), published)
 
 
 def test_sigterm_on_sim_time_logs_clock_time(tmp_path, ros_env):

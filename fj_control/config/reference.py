@@ -173,7 +173,9 @@ def topics_reference() -> str:
              'All names are relative (namespaces and remapping apply), except `/clock` and '
              "`/diagnostics` (global by ROS convention); `<node>/loop_timing` is each node's "
              'private `~/loop_timing`. Units follow REP-103 (rad, rad/s, N m, s). QoS is '
-             "the publisher's: volatile, with the reliability and history depth given; "
+             "the publisher's: volatile, with the reliability and history depth given (a "
+             'reliable reader that stalls, a recorder, has up to that many samples repaired; '
+             'the commands keep 10, [recording.md](recording.md#a-stalled-recorder)); '
              'free-running, every subscription is best effort (it matches reliable and '
              'best-effort publishers alike), in lockstep every endpoint is reliable and keeps '
              'all; every endpoint takes `qos_overrides` '

@@ -92,9 +92,31 @@ class Topic:
     units: str
     meaning: str
     reliable: bool = True
-    depth: int = 10
+    #: The publisher's history (KEEP_LAST depth, free-running): what a reliable reader that
+    #: stalled (a recorder) can still have repaired. :data:`WRITER_HISTORY` by default;
+    #: :data:`COMMAND_HISTORY` for the commands.
+    depth: int = 0
     #: Recorded by default (the recorder's ``topics``; the analyser expects it in a bag).
     recorded: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.depth:
+            object.__setattr__(self, 'depth', WRITER_HISTORY)
+
+
+#: History depth of the graph's publishers, free-running: a reliable reader (the recorder,
+#: which subscribes reliable where the publisher is) that misses samples while it stalls has
+#: them repaired from this history, so a stall of up to this many periods (1 s at 1 kHz, the
+#: recorder's own queue_depth) loses nothing. With 10, a stall of 10 ms at 1 kHz lost samples
+#: for good (docs/recording.md, "A stalled recorder"). KEEP_LAST never blocks the publisher;
+#: the graph's own readers are best effort, so nothing is repaired to them.
+WRITER_HISTORY = 1000
+#: History depth of the command publishers: a driver's reliable command reader that missed
+#: some is better served by a gap than by a second of stale commands repaired before the
+#: newest.
+COMMAND_HISTORY = 10
+#: History depth of a free-running subscription that does not ask for its own.
+READER_DEPTH = 10
 
 
 TOPICS: tuple[Topic, ...] = (
@@ -104,22 +126,24 @@ TOPICS: tuple[Topic, ...] = (
           "theta; velocity q', theta'; effort: link = spring torque K(theta - q), motor = "
           'torque actually applied over the period that ends at the stamp'),
     Topic(TORQUE_COMMAND_TOPIC, FLOAT64, 'controller', ('plant / joint driver',), 'N m',
-          'motor torque to hold until the next command (within +-torque_limit)'),
+          'motor torque to hold until the next command (within +-torque_limit)',
+          depth=COMMAND_HISTORY),
     Topic(TORQUE_COMMAND_STAMPED_TOPIC, JOINT_STATE, 'controller', ('plant / joint driver',),
           'N m', 'name [motor_joint]; effort [the torque_command]; stamp = stamp of the joint '
           'state it answers (a receiver can tell a stale command; lockstep pairs answers with '
-          'steps by it); not recorded by default (a copy of torque_command)', recorded=False),
+          'steps by it); not recorded by default (a copy of torque_command)', recorded=False,
+          depth=COMMAND_HISTORY),
     Topic(EFFORT_CONTROLLER_COMMANDS_TOPIC, FLOAT64_ARRAY,
           'controller (command_outputs float64_multi_array); command_watchdog',
           ('JointGroupEffortController',), 'N m',
           'data: one effort per joint of effort_controller_joints (default [motor_joint]), '
           'the torque for the motor joint, 0 for any other; no stamp. Topic: '
-          'effort_controller_topic', recorded=False),
+          'effort_controller_topic', recorded=False, depth=COMMAND_HISTORY),
     Topic(JOINT_COMMANDS_TOPIC, JOINT_STATE, 'controller (command_outputs joint_state_effort)',
           ('topic-based hardware interface',), 'N m',
           'name = joint_commands_joints (default [motor_joint]); effort: the torque for the '
           'motor joint, 0 for any other; stamp = the joint state answered. Topic: '
-          'joint_commands_topic', recorded=False),
+          'joint_commands_topic', recorded=False, depth=COMMAND_HISTORY),
     Topic(REFERENCE_TOPIC, JOINT_STATE, 'trajectory', ('controller',), 'rad, rad/s, rad/s^2',
           "name [link_joint]; position y_d, velocity y_d', effort y_d'' (an acceleration, "
           'not a torque)'),

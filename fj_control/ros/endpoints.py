@@ -44,7 +44,7 @@ from rclpy.qos_overriding_options import (  # the declaration itself: PolledSubs
 from rclpy.subscription import Subscription
 
 from fj_control.config.qos import OVERRIDABLE
-from fj_control.config.topics import TOPICS
+from fj_control.config.topics import COMMAND_HISTORY, READER_DEPTH, TOPICS
 from fj_control.ros.base import FjNode
 from fj_control.ros.parameters import StartupError
 
@@ -84,19 +84,22 @@ def qos(topic: str, depth: int | None = None, *, keep_all: bool = False,
     """
     QoS of a topic of :data:`fj_control.config.topics.TOPICS`; ``depth`` overrides its own.
 
-    ``keep_all`` (lockstep): reliable, history KEEP_ALL. Else KEEP_LAST of the topic's depth,
-    best effort for a ``reader`` (it matches reliable and best-effort writers alike) and the
-    topic's reliability for a writer. A topic not in the table (a driver's command topic
-    renamed by a parameter) is reliable with depth 10.
+    ``keep_all`` (lockstep): reliable, history KEEP_ALL. Else KEEP_LAST: a ``reader`` best
+    effort (it matches reliable and best-effort writers alike) with :data:`READER_DEPTH`, a
+    writer with the topic's reliability and history depth (:data:`WRITER_HISTORY`, the
+    commands :data:`COMMAND_HISTORY`). A topic not in the table (a driver's command topic
+    renamed by a parameter) is written reliable with the commands' depth.
     """
     row = next((t for t in TOPICS if t.name == topic), None)
     reliable = row.reliable if row is not None else True
     if keep_all:
         return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
-    reliability = (ReliabilityPolicy.RELIABLE if reliable and not reader
-                   else ReliabilityPolicy.BEST_EFFORT)
+    if reader:
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth or READER_DEPTH,
+                          reliability=ReliabilityPolicy.BEST_EFFORT)
+    reliability = ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT
     return QoSProfile(history=HistoryPolicy.KEEP_LAST,
-                      depth=depth or (row.depth if row is not None else 10),
+                      depth=depth or (row.depth if row is not None else COMMAND_HISTORY),
                       reliability=reliability)
 
 
