@@ -99,6 +99,7 @@ controller:
     hold_stiffness: 4.0        # N m/rad
     hold_damping: 2.5          # N m s/rad
     hold_torque_limit: 20.0    # N m
+    lock_recovery: hold        # command at the limit outside rho: hold until calm, re-enter
     performance:
       kind: eftpf
       initial_bound: 1.0

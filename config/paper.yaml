@@ -55,6 +55,7 @@ controller:
     motor_feedforward: 1.0     # J_m lambda3_dot in Eq.(43), as printed
     reference_blend: none      # the law tracks y_d from t = 0
     bound_widening: none       # the prescribed rho only
+    lock_recovery: none        # no hold-and-re-enter after a lasting saturation
     start_rates: zero          # virtual-control rates 0 on the first sample
     performance:
       kind: eftpf

@@ -162,3 +162,22 @@ def test_leaving_the_bound_restarts_rho_and_the_blend_from_the_measured_state():
     ctl.step(t=0.601, dt=1e-3, measurement=out, reference=Reference(0.0, 0.0), disturbance=d)
     assert ctl.bound == 1.0 and ctl.error == 0.0
     assert ctl.blended_reference.position == pytest.approx(0.05)
+
+
+def test_a_blend_of_its_own_duration_ends_on_y_d_then_and_not_before():
+    # A lock recovery's re-entry blends over a duration of its own (core.controller).
+    traj = Trajectory(TrajectoryParams(kind='sine'))
+    blend = ReferenceBlend(0.5)
+    blend.start(0.0, 1.0, 0.0, traj.evaluate(0.0), duration=1.3)
+    assert blend.active(1.29) and not blend.active(1.3)
+    assert _blended(traj, blend, 1.0).position != pytest.approx(traj.evaluate(1.0).position)
+    assert _blended(traj, blend, 1.3) == traj.evaluate(1.3)
+    # Continuous at its end: one-sided differences of y_r against y_d's rate there.
+    h = 1e-5
+    slope = (_blended(traj, blend, 1.3).position - _blended(traj, blend, 1.3 - h).position) / h
+    assert slope == pytest.approx(traj.evaluate(1.3).velocity, abs=1e-3)
+    # The next start without one has the configured duration again.
+    blend.start(2.0, 0.0, 0.0, traj.evaluate(2.0))
+    assert blend.current_duration == 0.5
+    with pytest.raises(ValueError, match='must be > 0'):
+        blend.start(0.0, 0.0, 0.0, traj.evaluate(0.0), duration=0.0)

@@ -13,7 +13,10 @@ The closed loop offline (fj_control.sim.offline): the key requirements, 10 s run
 - a 50 ms stall of the controller in the start transient (the wall-clock physics going on
   with the torque held) is re-entered: the error is inside rho_inf again by T1 after it;
 - a re-activation (the hold, then a reset from the measurement) near the reference peaks
-  within 1.5x the steady state, one behind a moving sin 2t at several times it.
+  within 1.5x the steady state, one behind a moving sin 2t at several times it;
+- a 20 N m link pulse that locks the law into a saturated whirl (shown without the recovery)
+  is held until the joint is calm and re-entered over a blend scaled to the distance: back
+  inside rho_inf of y_d, never half a turn from it.
 """
 
 import dataclasses
@@ -282,3 +285,86 @@ def test_a_re_activation_behind_a_moving_reference_costs_more():
     # (a re-activation that never happens, a peak window that misses it).
     steady, peak = _reactivation_peaks(SCENARIOS['sine'], 0.1)
     assert peak > 3.0 * steady, (steady, peak)
+
+
+# -- lock recovery (docs/hardware.md, "Lock recovery") ------------------------------------------
+
+#: A 50 ms link torque pulse of 20 N m at 3 s: what locked the earlier default into a
+#: saturated whirl for the rest of the run.
+PULSE = ('plant.link_disturbance.step_times:=[3.0, 3.05]',
+         'plant.link_disturbance.step_values:=[20.0, -20.0]')
+
+
+@cache
+def _pulse_run(scenario, recovery):
+    """
+    8 s of the default with the pulse.
+
+    Return per sample (t, q - y_d, tau, q', theta', recovering before the step), the
+    re-entries as (|q - y_d| at the re-entry, the duration of the blend that followed), and
+    the controller.
+    """
+    loop = closed_loop([DEFAULT, *SCENARIOS[scenario]],
+                       [*PULSE, f'controller.lock_recovery:={recovery}'])
+    plant, sensors, est, traj, ctl = (loop.plant, loop.sensors, loop.estimator,
+                                      loop.trajectory, loop.controller)
+    rows, entries, distance = [], [], None
+    for k in range(int(round(8.0 / loop.dt))):
+        t = k * loop.dt
+        meas = sensors.measure(plant.state, loop.dt)
+        ref = traj.evaluate(t)
+        estimate = est.step(dt=loop.dt, measurement=meas, applied_torque=plant.applied_torque)
+        was = ctl.recovering
+        tau = ctl.step(t=t, dt=loop.dt, measurement=meas, reference=ref, disturbance=estimate)
+        if distance is not None:  # the step after the re-entry starts its blend
+            entries.append((distance, ctl.blend.current_duration))
+            distance = None
+        if was and not ctl.recovering:
+            distance = abs(meas.link_angle - ref.position)
+        rows.append((t, meas.link_angle - ref.position, tau, meas.link_velocity,
+                     meas.motor_velocity, was))
+        plant.step(tau, loop.dt)
+    return np.array(rows), entries, ctl
+
+
+@pytest.mark.parametrize('scenario', SCENARIOS)
+def test_a_pulse_that_locks_the_law_is_held_and_re_entered(scenario):
+    rows, entries, ctl = _pulse_run(scenario, 'hold')
+    t, error, tau = rows[:, 0], rows[:, 1], rows[:, 2]
+    assert ctl.lock_recoveries >= 1 and entries
+    # Bounded: the joint stays within half a turn of y_d, the torque within its limit.
+    assert np.all(np.abs(error) < np.pi)
+    assert np.all(np.abs(tau) <= ctl.params.torque_limit)
+    # And back: inside rho_inf of y_d over the last second.
+    assert np.all(np.abs(error[t >= 7.0]) < ctl.performance_params.final_bound)
+    # While recovering the command is the hold's, within its own limit.
+    recovering = rows[:, 5].astype(bool)
+    assert recovering.any()
+    assert np.all(np.abs(tau[recovering]) <= ctl.params.hold_torque_limit)
+
+
+@pytest.mark.parametrize('scenario', SCENARIOS)
+def test_without_the_recovery_the_same_pulse_locks_the_law(scenario):
+    # The other side of the previous test: the pulse does lock the law, and nothing else
+    # brings it back (restarts and the widened bound keep the law's own error small while
+    # the link turns over).
+    rows, _, ctl = _pulse_run(scenario, 'none')
+    t, error, tau = rows[:, 0], rows[:, 1], rows[:, 2]
+    assert ctl.lock_recoveries == 0
+    assert np.max(np.abs(error)) > np.pi
+    assert np.mean(np.abs(tau[t >= 7.0]) >= ctl.params.torque_limit) > 0.5
+
+
+def test_the_re_entry_waits_for_calm_and_blends_over_a_time_scaled_to_the_distance():
+    rows, entries, ctl = _pulse_run('step', 'hold')
+    p = ctl.params
+    recovering = rows[:, 5].astype(bool)
+    ends = np.nonzero(recovering[:-1] & ~recovering[1:])[0]  # last recovering sample
+    assert ends.size == len(entries)
+    for end, (distance, duration) in zip(ends, entries):
+        # calm_time of calm samples (both velocities below their limits) before the re-entry
+        calm = rows[end - int(round(p.calm_time / 0.001)) + 1:end + 1]
+        assert np.all(np.abs(calm[:, 3]) < p.calm_link_velocity)
+        assert np.all(np.abs(calm[:, 4]) < p.calm_motor_velocity)
+        expected = p.blend_time * max(1.0, np.sqrt(distance / p.recovery_distance))
+        assert duration == pytest.approx(expected, rel=1e-12)

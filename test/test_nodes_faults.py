@@ -522,3 +522,35 @@ def test_with_a_start_blend_a_large_initial_error_starts_and_the_widened_bound_i
     # rho_w is published with rho every step and never below it.
     assert len(widened) == len(r.bounds) == 5
     assert all(w.data >= b.data for w, b in zip(widened, r.bounds))
+
+
+def test_a_lock_recovery_shows_on_diagnostics_and_each_transition_is_logged_once(rig,
+                                                                                 monkeypatch):
+    r = rig()
+    r.run(5)
+    ctl = r.node.controller
+    # The core's lock detection (tested in test_core_closed_loop) says "lock" once.
+    answers = iter([True])
+    monkeypatch.setattr(ctl, '_locked', lambda dt: next(answers, False))
+    logged = []
+    logger = r.node.get_logger()
+    fake = types.SimpleNamespace(
+        warning=lambda m: logged.append(('warning', m)), info=lambda m: logged.append(('info', m)),
+        error=logger.error, debug=logger.debug)
+    monkeypatch.setattr(r.node, 'get_logger', lambda: fake)
+    r.step()
+    assert ctl.recovering
+    r.run(5)  # the joint is at rest: calm, but not yet for calm_time
+    level, message, values = r.status()
+    assert level == WARN and message.startswith('lock recovery')
+    assert values['recovering'] == 'true' and values['lock_recoveries'] == '1'
+    # The hold's torque meanwhile, within its own limit.
+    hold_limit = ctl.params.hold_torque_limit
+    assert all(abs(m.data) <= hold_limit for m in r.torques[-5:])
+    r.until(lambda: not ctl.recovering)
+    r.run(3)
+    level, message, values = r.status()
+    assert values['recovering'] == 'false' and values['lock_recoveries'] == '1'
+    assert not message.startswith('lock recovery')
+    recovery = [(kind, m) for kind, m in logged if 'lock recovery' in m]
+    assert [kind for kind, _ in recovery] == ['warning', 'info'], recovery

@@ -61,19 +61,30 @@ class ReferenceBlend:
         if not duration > 0.0:
             raise ValueError(f'blend duration {duration!r}: must be > 0')
         self.duration = duration
+        #: T_b of the blend under way (``duration`` unless a start asked for another).
+        self.current_duration = duration
         self.start_time: float | None = None
         self.offset = 0.0
         self.offset_rate = 0.0
 
     def active(self, t: float) -> bool:
         """Return True if a blend is under way at ``t``."""
-        return self.start_time is not None and t - self.start_time < self.duration
+        return self.start_time is not None and t - self.start_time < self.current_duration
 
-    def start(self, t: float, position: float, velocity: float, reference: Reference) -> None:
-        """Start a blend at ``t`` from (``position``, ``velocity``) into ``reference`` = y_d(t)."""
+    def start(self, t: float, position: float, velocity: float, reference: Reference,
+              duration: float | None = None) -> None:
+        """
+        Start a blend at ``t`` from (``position``, ``velocity``) into ``reference`` = y_d(t).
+
+        ``duration`` replaces ``self.duration`` for this blend only (a lock recovery's
+        re-entry, which may need longer than the configured T_b).
+        """
+        if duration is not None and not duration > 0.0:
+            raise ValueError(f'blend duration {duration!r}: must be > 0')
         self.start_time = t
         self.offset = position - reference.position
         self.offset_rate = velocity - reference.velocity
+        self.current_duration = self.duration if duration is None else duration
 
     def cancel(self) -> None:
         """Stop blending: from now on y_r = y_d."""
@@ -85,10 +96,10 @@ class ReferenceBlend:
         if self.start_time is None:
             return reference
         tau = t - self.start_time
-        if tau >= self.duration:
+        if tau >= self.current_duration:
             return reference
         tau = max(tau, 0.0)
-        inv = 1.0 / self.duration
+        inv = 1.0 / self.current_duration
         b, db, ddb = smoothstep(tau * inv)
         db *= inv
         ddb *= inv * inv

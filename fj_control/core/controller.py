@@ -27,10 +27,17 @@ clamp alone the loop does not come back here: the gains at rho_inf with the erro
 the bound saturate the torque and the error grows (a 50 ms, 60 N m pulse at t = 3 s on the
 default: |e| to 700 rad); restarted, the same pulse leaves the bound for one period and the
 error is back at 3.3e-5 rad within 2 s.
+
+A lock (``lock_recovery``: the command at the limit for ``lock_fraction`` of the last
+``lock_window`` with |e| >= rho, the state of a shock or of a start the plant cannot follow)
+is left through the hold reaction until the joint is calm and a re-entry from the measured
+state over a blend scaled to the distance to y_d (docs/hardware.md, "Lock recovery"); while
+``recovering`` the step returns the hold's torque and does not run the law.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 import math
 
@@ -118,6 +125,27 @@ class ControllerParams:
     widening_trigger: float = param(0.5, 'a clamped command widens the bound only while '
                                     '|e| >= this times the bound (< widening_max_ratio)',
                                     low=0.0, high=1.0)
+    lock_recovery: str = param('hold', 'after a lasting saturation outside the bound (a '
+                               'shock, a model error in the start): hold (the hold reaction '
+                               'until the joint is calm, then a bumpless re-entry over a blend '
+                               'scaled to the distance, docs/hardware.md "Lock recovery") or '
+                               'none', choices=('hold', 'none'))
+    lock_window: float = param(0.05, 'the window over which the saturated share of the '
+                               'commands is compared with lock_fraction, s', low=0.0,
+                               open_low=True)
+    lock_fraction: float = param(0.9, 'saturated share of the last lock_window of commands '
+                                 'that, with |e| >= rho, starts a lock recovery', low=0.0,
+                                 high=1.0, open_low=True)
+    calm_link_velocity: float = param(0.2, "lock recovery: the joint is calm once |q'| stays "
+                                      'below this, rad/s (with the motor, for calm_time)',
+                                      low=0.0, open_low=True)
+    calm_motor_velocity: float = param(1.0, "lock recovery: and |theta'| below this, rad/s",
+                                       low=0.0, open_low=True)
+    calm_time: float = param(0.1, 'lock recovery: calm this long ends the hold, s', low=0.0)
+    recovery_distance: float = param(0.5, 'lock recovery: the re-entry blend lasts blend_time '
+                                     'x max(1, sqrt(|q - y_d| / this)), rad (the distance the '
+                                     'default start handles within blend_time)', low=0.0,
+                                     open_low=True)
     start_rates: str = param('measured', 'virtual-control rates on the first sample after a '
                              "(re)start: zero, or measured (lambda1: y_r'', lambda2: x2, "
                              'lambda3: the nominal link acceleration)',
@@ -170,7 +198,9 @@ class PrescribedPerformanceController:
     ``outside_bound`` (|e| >= rho_w) and ``outside_prescribed`` (|e| >= rho); the counters
     ``bound_violations``, ``restarts``, ``saturations``, ``saturation_restarts`` (restarts after
     ``saturation_restart`` s of uninterrupted saturation following a stall, also counted in
-    ``restarts``) and ``reference_jumps``.
+    ``restarts``), ``reference_jumps`` and ``lock_recoveries`` (``recovering`` while one is
+    under way: the hold's torque, ``error`` = q - y_d, ``bound`` = ``widened_bound`` = 0,
+    both outside flags set).
     ``fault_reaction`` is the object (:mod:`fj_control.core.hold`) whose ``engage`` and
     ``torque`` give the torque while the node has a fault latched; ``hold`` is the hold
     reaction whichever is configured. ``fault`` is non-empty (the reason) once
@@ -218,6 +248,17 @@ class PrescribedPerformanceController:
         self._after_stall = False
         self._off_limit_time = 0.0
         self.reference_jumps = 0
+        self.lock_recoveries = 0
+        self._quiet_disturbance: DisturbanceEstimate | None = None
+        self.recovering = False
+        #: The last lock_window of periods: (dt in ns, saturated), with the sums of both (ns).
+        #: Integers and a window, not a filtered float share: a float state of the controller
+        #: would be a mode of the loop's linearisation (fj_control.sim.linear finds states by
+        #: themselves), one that nothing feeds back.
+        self._window: deque[tuple[int, bool]] = deque()
+        self._window_sums = [0, 0]
+        self._calm_time = 0.0
+        self._next_blend_time: float | None = None
         self.error = self.bound = self.widened_bound = self.transformed_error = 0.0
         self.reference_error = 0.0
         self.blended_reference = Reference(0.0, 0.0, 0.0)
@@ -266,6 +307,9 @@ class PrescribedPerformanceController:
         self.start_time = None
         self._start_measurement = measurement
         self.fault = ''
+        self.recovering = False
+        self._clear_window()
+        self._next_blend_time = None
         self._restart_times = []
         self.fault_reaction.release()
 
@@ -275,7 +319,9 @@ class PrescribedPerformanceController:
         start = self._start_measurement or measurement
         self._start_measurement = None
         if self.blend is not None:
-            self.blend.start(t, start.link_angle, start.link_velocity, reference)
+            self.blend.start(t, start.link_angle, start.link_velocity, reference,
+                             duration=self._next_blend_time)
+            self._next_blend_time = None
         if self.widening is not None:
             self.widening.reset()
         self._overshoot = 0.0
@@ -341,6 +387,8 @@ class PrescribedPerformanceController:
             self.saturated = False
             return self._limit(self.fault_reaction.torque(measurement))
         self._last_measurement, self._last_disturbance = measurement, disturbance
+        if self.recovering:
+            return self._recover(t, dt, measurement, reference)
         if self.start_time is None:
             self._start(t, measurement, reference)
         elif self.blend is not None and p.reference_jump > 0.0:
@@ -460,7 +508,21 @@ class PrescribedPerformanceController:
         tau = (-km * (x1 - x3) + p.motor_feedforward * jm * lam3_dot + motor_disturbance
                - p.k4 * eps4 - p.torque_coupling * eps3)
         limited = self._limit(tau)
-        if self.outside_bound:
+        if not (self.saturated or self.outside_prescribed):
+            self._quiet_disturbance = disturbance
+        if p.lock_recovery == 'hold' and self._locked(dt):
+            # The law saturates outside its bound and does not come back by itself (a
+            # shock, a start the plant cannot follow): hold until the joint is calm, then
+            # re-enter (docs/hardware.md, "Lock recovery").
+            self.lock_recoveries += 1
+            self.recovering = True
+            self._calm_time = 0.0
+            # The load to hold against: the estimate of the last period controlled unsaturated
+            # inside rho, not the current one (the estimator follows the whirl of the lock;
+            # engaged on it, the hold's set point and feed-forward are off by as much, and the
+            # joint travelled more than half a turn in the recovery of a 20 N m pulse).
+            self.hold.engage(measurement, self._quiet_disturbance or DisturbanceEstimate(0.0, 0.0))
+        elif self.outside_bound:
             self._exit_bound()
         elif not math.isfinite(tau) and p.bound_exit == 'restart':
             # Only non-finite inputs make a non-finite torque, and they may have left the
@@ -479,6 +541,56 @@ class PrescribedPerformanceController:
         else:
             self._saturated_time = 0.0
         return limited
+
+    def _locked(self, dt: float) -> bool:
+        """Add this period to the window; True once its saturated share and |e| >= rho say lock."""
+        window, sums = self._window, self._window_sums
+        dt_ns = round(dt * 1e9)
+        window.append((dt_ns, self.saturated))
+        sums[0] += dt_ns
+        sums[1] += dt_ns if self.saturated else 0
+        span_ns = round(self.params.lock_window * 1e9)
+        while len(window) > 1 and sums[0] - window[0][0] >= span_ns:
+            old_ns, old_saturated = window.popleft()
+            sums[0] -= old_ns
+            sums[1] -= old_ns if old_saturated else 0
+        return (sums[0] >= span_ns and sums[1] >= self.params.lock_fraction * sums[0]
+                and self.outside_prescribed)
+
+    def _clear_window(self) -> None:
+        self._window.clear()
+        self._window_sums = [0, 0]
+
+    def _recover(self, t: float, dt: float, measurement: JointMeasurement,
+                 reference: Reference) -> float:
+        """One period of a lock recovery: the hold; once the joint is calm, the re-entry."""
+        p = self.params
+        x1 = measurement.link_angle
+        calm = (abs(measurement.link_velocity) < p.calm_link_velocity
+                and abs(measurement.motor_velocity) < p.calm_motor_velocity)
+        self._calm_time = self._calm_time + dt if calm else 0.0
+        # Telemetry of a period without the law: the error to y_d and a bound of 0 (none in
+        # force), so that any reader counts the period as outside.
+        self.error = self.reference_error = x1 - reference.position
+        self.bound = self.widened_bound = 0.0
+        self.blended_reference = reference
+        self.outside_bound = self.outside_prescribed = True
+        self.transformed_error = math.nan
+        tau = self._limit(self.hold.torque(measurement))
+        if self._calm_time >= p.calm_time:
+            # Re-enter as a start does, from the measured state, over a blend long enough
+            # for the distance: the default start moves recovery_distance within blend_time
+            # at a fraction of the limit, and the peak acceleration of the nonic falls with
+            # the square of its duration.
+            self.recovering = False
+            self._clear_window()
+            self.hold.release()
+            distance = abs(x1 - reference.position)
+            self._next_blend_time = p.blend_time * max(
+                1.0, math.sqrt(distance / p.recovery_distance))
+            self.start_time = None
+            self._start_measurement = measurement
+        return tau
 
     def _pd(self, e: float, e_dot: float, e_motor: float, e_motor_dot: float) -> float:
         p = self.params

@@ -145,6 +145,8 @@ class ControllerNode(ManagedNode):
         self.repeated = 0
         self.ignored = 0
         self.unsafe = 0
+        #: The core's lock recovery as of the last step (its transitions are logged once).
+        self._recovering = False
         self._first_step: float | None = None
         self._warn_step = Throttled(self.get_logger())
         #: unconfigured, inactive (the lifecycle's), starting (waiting for inputs / warm-up),
@@ -259,6 +261,8 @@ class ControllerNode(ManagedNode):
             if not self.lockstep:
                 self.mode.latch(f'control law failed: {exc!r}')
             return False
+        if self.controller.recovering != self._recovering:
+            self._log_recovery(q, reference.position)
         limit = self.controller.params.torque_limit
         if not (math.isfinite(tau) and -limit <= tau <= limit):
             self.unsafe += 1
@@ -290,6 +294,20 @@ class ControllerNode(ManagedNode):
         if self._first_step is None:
             self._first_step = time.monotonic()
         return True
+
+    def _log_recovery(self, q: float, y_d: float) -> None:
+        """Log a transition of the core's lock recovery, once."""
+        ctl = self.controller
+        self._recovering = ctl.recovering
+        if ctl.recovering:
+            self.get_logger().warning(
+                f'lock recovery {ctl.lock_recoveries}: the command stayed at the limit outside '
+                f'the bound; holding (q = {q:.3f} rad, y_d = {y_d:.3f} rad) until the joint is '
+                'calm')
+        else:
+            self.get_logger().info(
+                f'lock recovery {ctl.lock_recoveries}: calm at q = {q:.3f} rad, re-entering '
+                f'(y_d = {y_d:.3f} rad)')
 
     def telemetry_batches(self) -> list[Any]:
         """Loop timing and the performance rows (flushed at shutdown)."""
@@ -324,6 +342,8 @@ class ControllerNode(ManagedNode):
                         'bound_violations': ctl.bound_violations,
                         'bound_restarts': ctl.restarts,
                         'saturation_restarts': ctl.saturation_restarts,
+                        'lock_recoveries': ctl.lock_recoveries,
+                        'recovering': ctl.recovering,
                         'saturations': ctl.saturations, 'unsafe_torques': self.unsafe,
                         'limited_torques': self.limited,
                         'repeated_stamps': self.repeated, 'old_stamps': self.ignored}
@@ -343,6 +363,8 @@ class ControllerNode(ManagedNode):
             return WARN, 'waiting for inputs (not controlling)', values
         if degraded:
             return WARN, degraded, values
+        if ctl.recovering:
+            return WARN, 'lock recovery: holding until the joint is calm', values
         if violations > 0:
             return WARN, f'{violations} periods with |e| >= rho', values
         if bad:
@@ -358,7 +380,8 @@ class ControllerNode(ManagedNode):
             f'{self.steps} steps ({rate:.1f} Hz); bound violations '
             f'{self.controller.bound_violations}, saturations {self.controller.saturations}, '
             f'restarts {self.controller.restarts} (after a stall '
-            f'{self.controller.saturation_restarts}), repeated stamps {self.repeated}, '
+            f'{self.controller.saturation_restarts}), lock recoveries '
+            f'{self.controller.lock_recoveries}, repeated stamps {self.repeated}, '
             f'old stamps {self.ignored}, rejected '
             f'{rejected or "none"}, unsafe torques {self.unsafe}, faults {self.faults}, '
             f'resets {self.resets}')

@@ -12,9 +12,12 @@ y_d = sin 2t and on the 0.5 rad step, or on the row's own reference. Per run it 
 - **widened**: the peak of the widened bound rho_w where it exceeded rho (the saturation
   auxiliary system, :mod:`fj_control.core.saturation`), and when the error was back inside
   rho for good (the first sample after the last one outside);
-- max |e| after T1, peak |tau|, RMS tau after T1, the controller's restarts (of which
-  ``saturation_restarts`` after a lasting saturation), and **diverged**
-  (a non-finite value or |e| > pi, :func:`fj_control.core.metrics.compute_metrics`).
+- max |e| after T1 (the law's error, to the blended reference) and max |q - y_d| after T1
+  (the user's error: after a restart or a lock recovery the law's error is to a new blend
+  and says nothing about how far the joint went; a jump of y_d counts in full), peak |tau|,
+  RMS tau after T1, the controller's restarts (of which ``saturation_restarts`` after a
+  lasting saturation), its lock recoveries, and **diverged** (a non-finite value, or |e| or
+  |q - y_d| > pi, :func:`fj_control.core.metrics.compute_metrics`).
 
 :func:`torque_need` is what the reference physically needs: the inverse dynamics of the
 Section 5 plant along the reference the law tracks (the blend from rest into y_d included),
@@ -114,11 +117,14 @@ class RunResult:
     widened_peak: float | None
     back_inside: float | None
     max_error_after_t1: float | None
+    #: max |q - y_d| after T1: the user's error (a jump of y_d included).
+    max_user_error_after_t1: float | None
     peak_torque: float
     rms_torque_after_t1: float | None
     restarts: int
     diverged: bool
     saturation_restarts: int = 0
+    lock_recoveries: int = 0
     metrics: dict = field(default_factory=dict, repr=False)
 
 
@@ -142,6 +148,12 @@ def run_cell(row: Row, trajectory: str, duration: float = DURATION,
     t, e, rho = s['time'], s['error'], s['bound']
     widened = s['widened_bound']
     m = compute_metrics(t, e, rho, s['torque_command'], run.settling_time)
+    # The user's error q - y_d, not the law's: after a restart or a lock recovery the law
+    # tracks a new blend from wherever the joint was, so its error says nothing about how far
+    # the joint went (a locked loop's law error stayed below 1 rad while the link turned over
+    # many times).
+    user = compute_metrics(t, s['link_angle'] - s['reference'], rho, s['torque_command'],
+                           run.settling_time)
     with np.errstate(invalid='ignore'):
         outside = ~(np.abs(e) < rho)
         wider = widened > rho * (1.0 + 1e-12)
@@ -155,11 +167,13 @@ def run_cell(row: Row, trajectory: str, duration: float = DURATION,
         row=row.name, trajectory=trajectory, bound_held=m['bound_held'],
         widened_peak=float(np.max(widened[wider])) if wider.any() else None,
         back_inside=back, max_error_after_t1=m['max_abs_error_after_T1'],
+        max_user_error_after_t1=user['max_abs_error_after_T1'],
         peak_torque=m['max_abs_torque'],
         rms_torque_after_t1=(float(np.sqrt(np.mean(tau[after] ** 2))) if after.any()
                              else None),
-        restarts=loop.controller.restarts, diverged=m['diverged'],
-        saturation_restarts=loop.controller.saturation_restarts, metrics=m)
+        restarts=loop.controller.restarts, diverged=m['diverged'] or user['diverged'],
+        saturation_restarts=loop.controller.saturation_restarts,
+        lock_recoveries=loop.controller.lock_recoveries, metrics=m)
 
 
 def run_matrix(rows: Iterable[Row] = ROWS, duration: float = DURATION) -> list[RunResult]:
@@ -221,8 +235,9 @@ def format_cell_value(x: float | None, fmt: str) -> str:
 def markdown(results: Sequence[RunResult]) -> str:
     """Return the matrix as a Markdown table."""
     lines = ['| row | reference | bound held | widened to (back inside ρ at) | '
-             'max \\|e\\| after T1 | peak \\|τ\\| | RMS τ after T1 | restarts | diverged |',
-             '|---|---|---|---|---|---|---|---|---|']
+             'max \\|e\\| after T1 | max \\|q − y_d\\| after T1 | peak \\|τ\\| | '
+             'RMS τ after T1 | restarts | lock recoveries | diverged |',
+             '|---|---|---|---|---|---|---|---|---|---|---|']
     for r in results:
         if r.widened_peak is None and r.back_inside is None:
             widened = '—'
@@ -237,8 +252,9 @@ def markdown(results: Sequence[RunResult]) -> str:
         lines.append(
             f'| {r.row} | {r.trajectory} | {"yes" if r.bound_held else "**no**"} | {widened} '
             f'| {format_cell_value(r.max_error_after_t1, ".2e")} rad '
+            f'| {format_cell_value(r.max_user_error_after_t1, ".2e")} rad '
             f'| {r.peak_torque:.1f} N·m | {format_cell_value(r.rms_torque_after_t1, ".2f")} N·m '
-            f'| {r.restarts} | {"**yes**" if r.diverged else "no"} |')
+            f'| {r.restarts} | {r.lock_recoveries} | {"**yes**" if r.diverged else "no"} |')
     return '\n'.join(lines)
 
 

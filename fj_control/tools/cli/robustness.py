@@ -56,8 +56,9 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _sweep(duration: float) -> str:
-    lines = ['| reference | torque limit | bound held | widened to | max \\|e\\| after T1 | '
-             'restarts | diverged |', '|---|---|---|---|---|---|---|']
+    lines = ['| reference | torque limit | bound held | widened to | max \\|e\\| after T1 '
+             '| max \\|q − y_d\\| after T1 | restarts | lock recoveries | diverged |',
+             '|---|---|---|---|---|---|---|---|---|']
     for trajectory in ('sine', 'step'):
         need = torque_need(trajectory)[0]
         for factor in (0.5, 1.0, 1.25, 1.5, 2.0):
@@ -67,8 +68,9 @@ def _sweep(duration: float) -> str:
             widened = '—' if r.widened_peak is None else f'{r.widened_peak:.3g} rad'
             lines.append(f'| {trajectory} | {limit:.1f} N·m ({factor:g} x need) | '
                          f'{"yes" if r.bound_held else "**no**"} | {widened} '
-                         f'| {r.max_error_after_t1:.2e} rad | {r.restarts} '
-                         f'| {"**yes**" if r.diverged else "no"} |')
+                         f'| {r.max_error_after_t1:.2e} rad '
+                         f'| {r.max_user_error_after_t1:.2e} rad | {r.restarts} '
+                         f'| {r.lock_recoveries} | {"**yes**" if r.diverged else "no"} |')
     return '\n'.join(lines)
 
 
