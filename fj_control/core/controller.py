@@ -575,7 +575,8 @@ class PrescribedPerformanceController:
         self.bound = self.widened_bound = 0.0
         self.blended_reference = reference
         self.outside_bound = self.outside_prescribed = True
-        self.transformed_error = math.nan
+        # eps1 has no meaning without the law; 0, not a NaN, in the published rows.
+        self.transformed_error = 0.0
         tau = self._limit(self.hold.torque(measurement))
         if self._calm_time >= p.calm_time:
             # Re-enter as a start does, from the measured state, over a blend long enough

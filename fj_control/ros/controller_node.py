@@ -306,8 +306,8 @@ class ControllerNode(ManagedNode):
                 'calm')
         else:
             self.get_logger().info(
-                f'lock recovery {ctl.lock_recoveries}: calm at q = {q:.3f} rad, re-entering '
-                f'(y_d = {y_d:.3f} rad)')
+                f'lock recovery {ctl.lock_recoveries} ended at q = {q:.3f} rad (y_d = '
+                f'{y_d:.3f} rad): re-entering')
 
     def telemetry_batches(self) -> list[Any]:
         """Loop timing and the performance rows (flushed at shutdown)."""
