@@ -7,13 +7,17 @@ test_nodes_lifecycle's), fed through their handlers on the controller's fake ste
 (test_nodes_faults's Rig). Facts checked: what each state publishes (nothing unconfigured,
 the fault reaction's zero inactive, control only active), that activation restarts the law
 from rho(0), that deactivation ends a latched fault, the estimator's restart on activation
-against a fresh core estimator, and autostart.
+against a fresh core estimator, autostart, and, with the node in the loop of the core plant,
+a re-activation near y_d peaking within 1.5x the steady state (behind a moving y_d: more
+than 3x, as offline).
 """
 
 import math
+from pathlib import Path
 
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState
+import numpy as np
 import pytest
 from rclpy.lifecycle import TransitionCallbackReturn
 from sensor_msgs.msg import JointState
@@ -29,12 +33,15 @@ from test_nodes_faults import (
     ros,  # noqa: F401 - the module's rclpy fixture
 )
 
+from fj_control.config.schema import closed_loop
 from fj_control.ros.controller_node import WATCH_FREE_S
 from fj_control.ros.endpoints import set_stamp
 from fj_control.ros.health import WARN
 from fj_control.ros.plant_node import PlantNode
 from fj_control.ros.runtime import autostart
 from fj_control.ros.trajectory_node import TrajectoryNode
+
+CONFIG = Path(__file__).resolve().parents[1] / 'config'
 
 
 @pytest.fixture
@@ -274,3 +281,79 @@ def test_inactive_holds_where_the_joint_was_and_zero_once_stale(rig):
     node.trigger_deactivate()
     assert r.torques[-1].data == pytest.approx(_hold(node, (0.1, 0.12), (0.12, 0.0), d1, d2),
                                                abs=1e-12)
+
+
+def _closed_loop_through_the_node(r, scenario_files, off_s, at_s=3.0):
+    """
+    Run the controller node in the loop with the core plant, sensors, estimator, trajectory.
+
+    Every period: the sample's reference, disturbance estimate and joint state go to the
+    node's handlers (stamped alike), the torque it publishes drives the plant for the period.
+    At ``at_s`` the node is deactivated through its lifecycle (what ChangeState calls), for
+    ``off_s``, then activated again. Return (steady peak |tau| over [1 s, at_s), peak |tau|
+    within T1 of the re-activation, T1).
+    """
+    loop = closed_loop(scenario_files)
+    plant, sensors, est, traj = loop.plant, loop.sensors, loop.estimator, loop.trajectory
+    node = r.node
+    node.trigger_configure()
+    node.trigger_activate()
+    t1 = node.controller.performance.settling_time
+    dt = loop.dt
+    n = int(round((at_s + off_s + t1 + 0.5) / dt))
+    tau, times, torques, on = 0.0, [], [], None
+    for k in range(n):
+        t = k * dt
+        if abs(t - at_s) < dt / 2:
+            assert node.trigger_deactivate() == TransitionCallbackReturn.SUCCESS
+        if abs(t - (at_s + off_s)) < dt / 2:
+            assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+            on = t
+        r.now += dt
+        r.stamp += int(round(dt * 1e9))
+        meas = sensors.measure(plant.state, dt)
+        d = est.step(dt=dt, measurement=meas, applied_torque=plant.applied_torque)
+        y = traj.evaluate(t)
+        r.handle['reference'](reference(r.stamp, y.position, y.velocity, y.acceleration))
+        e = estimate(r.stamp)
+        e.effort = [d.link, d.motor]
+        r.handle['disturbance_estimate'](e)
+        sent = len(r.torques)
+        r.handle['joint_states'](joint_state(r.stamp, meas.link_angle, meas.motor_angle,
+                                             meas.link_velocity, meas.motor_velocity,
+                                             plant.applied_torque))
+        if len(r.torques) > sent:
+            tau = r.torques[-1].data
+        while r.now >= r.next_watch:
+            node._watch_free()
+            r.next_watch += WATCH_FREE_S
+        times.append(t)
+        torques.append(abs(tau))
+        plant.step(tau, dt)
+    times, torques = np.array(times), np.array(torques)
+    steady = torques[(times >= 1.0) & (times < at_s)].max()
+    return steady, torques[(times >= on) & (times < on + t1)].max(), t1
+
+
+@pytest.mark.parametrize('scenario, off_s', [('step', 0.5), ('sine', 0.002)])
+def test_a_re_activation_through_the_lifecycle_has_no_torque_jump(rig, scenario, off_s):
+    # Issue 13: a re-activation after a fault without a torque jump, its peak within 1.5x
+    # the steady peak, through the node's own transitions (deactivate: the fault reaction,
+    # the default hold; activate: the bumpless start from the measurement). Near y_d, as
+    # test_core_closed_loop's offline version; behind a moving y_d it costs what a start
+    # from rest costs (docs/graph.md, "Lifecycle").
+    r = rig(reference_blend='nonic', bound_widening='saturation')
+    files = [str(CONFIG / 'default.yaml'), *([str(CONFIG / 'scenario_step.yaml')]
+                                             if scenario == 'step' else [])]
+    steady, peak, _ = _closed_loop_through_the_node(r, files, off_s)
+    assert peak <= 1.5 * steady, (steady, peak)
+
+
+
+def test_a_re_activation_behind_a_moving_reference_through_the_lifecycle_costs_more(rig):
+    # The other side (so that the previous test cannot pass for a trivial reason): held
+    # 0.1 s behind sin 2t, catching up within T1 costs several times the steady peak, as
+    # offline.
+    r = rig(reference_blend='nonic', bound_widening='saturation')
+    steady, peak, _ = _closed_loop_through_the_node(r, [str(CONFIG / 'default.yaml')], 0.1)
+    assert peak > 3.0 * steady, (steady, peak)
