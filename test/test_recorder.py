@@ -326,6 +326,14 @@ def test_sigkill_loses_at_most_about_a_second(tmp_path, ros_env):
 STALL_S = 0.5
 
 
+def _socket_buffer_bytes():
+    """Return the kernel's default UDP receive buffer, bytes (the recorder's DDS sockets')."""
+    try:
+        return int(Path('/proc/sys/net/core/rmem_default').read_text())
+    except (OSError, ValueError):
+        return None
+
+
 @pytest.mark.parametrize('history', ['contract', '10'])
 def test_a_stalled_recorder_loses_nothing_the_publishers_history_holds(tmp_path, ros_env,
                                                                       history):
@@ -334,6 +342,11 @@ def test_a_stalled_recorder_loses_nothing_the_publishers_history_holds(tmp_path,
     # publisher's history. With the graph's publisher QoS (WRITER_HISTORY samples) every
     # joint state is in the bag; with a history of 10, as before, the stall's samples are
     # lost, which shows that the stall is long enough to matter.
+    buffer = _socket_buffer_bytes()
+    if history == '10' and (buffer is None or buffer > 1_000_000):
+        # The control needs a socket buffer that cannot hold the stall (the kernel default);
+        # a machine tuned for DDS (deployment.md, "Transport") holds it, and loses nothing.
+        pytest.skip(f'net.core.rmem_default = {buffer}: the stall fits in the socket buffer')
     bag_dir = tmp_path / 'stalled'
     env = _env(ros_env)
     publisher = _publisher(env, duration=2.0, history=history)
