@@ -11,6 +11,12 @@
   address (its port computed from the domain and participant id, as by default), puts every
   reader's and writer's data on UDP: a dead peer's UDP port only drops what is sent to it.
   Discovery is rmw_fastrtps's own (loopback, initial peer 127.0.0.1). docs/failures.md.
+
+  Every writer (rmw_fastrtps applies the default data_writer profile, then the ROS QoS) sends
+  a HEARTBEAT every 100 ms instead of Fast DDS's default 3 s: a reliable reader that missed
+  samples (a recorder whose UDP socket overflowed) asks for them on a heartbeat, and holds
+  back every later sample until they are repaired, so the period bounds how long its
+  delivery can stall. docs/recording.md, "A stalled recorder".
 -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
@@ -25,5 +31,13 @@
         </defaultUnicastLocatorList>
       </rtps>
     </participant>
+    <data_writer profile_name="fj_writer" is_default_profile="true">
+      <times>
+        <heartbeatPeriod>
+          <sec>0</sec>
+          <nanosec>100000000</nanosec>
+        </heartbeatPeriod>
+      </times>
+    </data_writer>
   </profiles>
 </dds>
