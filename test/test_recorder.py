@@ -150,6 +150,32 @@ def _stop(proc, sig, timeout=30):
     return out
 
 
+def _record(env, tmp, bag_dir, during=None, **publisher_args):
+    """
+    Record the test publisher until it ends, then stop the recorder with SIGINT.
+
+    ``during(recorder, start)`` runs once the publisher has started publishing (``start``: its
+    monotonic time). Return (messages published per topic, the recorder's output); the
+    recorder must have exited with 0.
+    """
+    publisher = _publisher(env, **publisher_args)
+    recorder = _recorder(env, _params_file(tmp, bag_dir))
+    try:
+        start = _read_json(publisher, 60)['start']
+        if during is not None:
+            during(recorder, start)
+        published = _read_json(publisher, 30)['published']
+        publisher.wait(timeout=30)
+        log = _stop(recorder, signal.SIGINT)
+    finally:
+        for proc in (publisher, recorder):
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGCONT)  # a stopped one must run to die
+                proc.kill()
+    assert recorder.returncode == 0, log
+    return published, log
+
+
 def _expected_joint_state(i):
     return ([i * 1e-3, -i * 1e-3], [float(i), 2.0 * i], [0.5 * i, 0.25])
 
@@ -159,19 +185,7 @@ def recording(tmp_path_factory, ros_env):
     """Record 2 s of the test publisher, stop with SIGINT; return bag, published count, log."""
     tmp = tmp_path_factory.mktemp('recording')
     bag_dir = tmp / 'bag'
-    env = _env(ros_env)
-    publisher = _publisher(env)
-    recorder = _recorder(env, _params_file(tmp, bag_dir))
-    try:
-        _read_json(publisher, 60)
-        published = _read_json(publisher, 30)['published']
-        publisher.wait(timeout=30)
-        log = _stop(recorder, signal.SIGINT)
-    finally:
-        for proc in (publisher, recorder):
-            if proc.poll() is None:
-                proc.kill()
-    assert recorder.returncode == 0, log
+    published, log = _record(_env(ros_env), tmp, bag_dir)
     return bag_dir, published, log
 
 
@@ -348,24 +362,15 @@ def test_a_stalled_recorder_loses_nothing_the_publishers_history_holds(tmp_path,
         # a machine tuned for DDS (deployment.md, "Transport") holds it, and loses nothing.
         pytest.skip(f'net.core.rmem_default = {buffer}: the stall fits in the socket buffer')
     bag_dir = tmp_path / 'stalled'
-    env = _env(ros_env)
-    publisher = _publisher(env, duration=2.0, history=history)
-    recorder = _recorder(env, _params_file(tmp_path, bag_dir))
-    try:
-        start = _read_json(publisher, 60)['start']
+
+    def stall(recorder, start):
         time.sleep(max(0.0, start + 0.5 - time.monotonic()))
         os.kill(recorder.pid, signal.SIGSTOP)
         time.sleep(STALL_S)
         os.kill(recorder.pid, signal.SIGCONT)
-        published = _read_json(publisher, 30)['published']
-        publisher.wait(timeout=30)
-        log = _stop(recorder, signal.SIGINT)
-    finally:
-        for proc in (publisher, recorder):
-            if proc.poll() is None:
-                os.kill(proc.pid, signal.SIGCONT)
-                proc.kill()
-    assert recorder.returncode == 0, log
+
+    published, log = _record(_env(ros_env), tmp_path, bag_dir, stall, duration=2.0,
+                             history=history)
     with open_bag(bag_dir) as bag:
         stamps = [m.publish_time_ns for m in bag.messages('/joint_states')]
     expected = [STAMP0_NS + i * 1_000_000 for i in range(published)]

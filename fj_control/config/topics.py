@@ -81,29 +81,6 @@ PER_STEP_TOPICS = (TRACKING_ERROR_TOPIC, PERFORMANCE_BOUND_TOPIC, TRANSFORMED_ER
                    WIDENED_BOUND_TOPIC)
 
 
-@dataclass(frozen=True)
-class Topic:
-    """One row of the topic table."""
-
-    name: str
-    type_name: str
-    publisher: str
-    subscribers: tuple[str, ...]
-    units: str
-    meaning: str
-    reliable: bool = True
-    #: The publisher's history (KEEP_LAST depth, free-running): what a reliable reader that
-    #: stalled (a recorder) can still have repaired. :data:`WRITER_HISTORY` by default;
-    #: :data:`COMMAND_HISTORY` for the commands.
-    depth: int = 0
-    #: Recorded by default (the recorder's ``topics``; the analyser expects it in a bag).
-    recorded: bool = True
-
-    def __post_init__(self) -> None:
-        if not self.depth:
-            object.__setattr__(self, 'depth', WRITER_HISTORY)
-
-
 #: History depth of the graph's publishers, free-running: a reliable reader (the recorder,
 #: which subscribes reliable where the publisher is) that misses samples while it stalls has
 #: them repaired from this history, so a stall of up to this many periods (1 s at 1 kHz, the
@@ -117,6 +94,24 @@ WRITER_HISTORY = 1000
 COMMAND_HISTORY = 10
 #: History depth of a free-running subscription that does not ask for its own.
 READER_DEPTH = 10
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One row of the topic table."""
+
+    name: str
+    type_name: str
+    publisher: str
+    subscribers: tuple[str, ...]
+    units: str
+    meaning: str
+    reliable: bool = True
+    #: The publisher's history (KEEP_LAST depth, free-running): what a reliable reader that
+    #: stalled (a recorder) can still have repaired; :data:`COMMAND_HISTORY` for the commands.
+    depth: int = WRITER_HISTORY
+    #: Recorded by default (the recorder's ``topics``; the analyser expects it in a bag).
+    recorded: bool = True
 
 
 TOPICS: tuple[Topic, ...] = (
