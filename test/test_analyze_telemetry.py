@@ -30,7 +30,12 @@ from fj_control.config.topics import (
     TIMING_COLUMNS,
     TRUTH_COLUMNS,
 )
-from fj_control.core.loop_metrics import distribution, late_periods, loop_timing_statistics
+from fj_control.core.loop_metrics import (
+    distribution,
+    late_periods,
+    loop_timing_statistics,
+    MAX_LISTED_SPANS,
+)
 from fj_control.core.metrics import compute_metrics, estimator_metrics
 from fj_control.tools.analyze import AnalysisError, analyze_bag, write_outputs
 from fj_control.tools.analyze.cdr import decode_timing
@@ -65,6 +70,22 @@ def test_late_share_counts_exactly_the_periods_beyond_1_2_nominal():
     assert s['period_max'] == 1.5 * PERIOD
     assert 'latency_p99' not in s  # only the columns given
     assert loop_timing_statistics({'period': periods}, None)['late_share'] is None
+
+
+def test_long_periods_are_counted_and_spanned_from_their_end_time():
+    periods = np.full(1000, PERIOD)
+    periods[[100, 700]] = [0.005, 0.0051]  # 5 ms exactly is not long; just beyond is
+    periods[[300, 301]] = [0.024, np.nan]  # NaN: no period
+    end = T0 * 1e-9 + np.cumsum(np.nan_to_num(periods))
+    s = loop_timing_statistics({'time': end, 'period': periods}, PERIOD)
+    assert s['long_periods'] == 2
+    expected = [[end[300] - 0.024, end[300]], [end[700] - 0.0051, end[700]]]
+    np.testing.assert_allclose(s['long_period_spans'], expected, rtol=0, atol=1e-6)
+    assert loop_timing_statistics({'period': periods}, PERIOD)['long_period_spans'] is None
+    many = np.full(MAX_LISTED_SPANS + 5, 0.01)
+    listed = loop_timing_statistics({'time': np.cumsum(many), 'period': many}, PERIOD)
+    assert listed['long_periods'] == MAX_LISTED_SPANS + 5
+    assert len(listed['long_period_spans']) == MAX_LISTED_SPANS
 
 
 def test_non_positive_and_missing_periods_are_not_periods():

@@ -74,13 +74,30 @@ def test_graph_figures_from_given_measurements():
         'loop_timing': {
             'controller': {'rate_hz': 998.0, 'period_p50': 1e-3, 'period_p99': 1.1e-3,
                            'period_max': 2e-3, 'late_share': 0.004, 'latency_p50': 2e-4,
-                           'latency_p99': 9e-4, 'latency_max': 3e-3},
+                           'latency_p99': 9e-4, 'latency_max': 3e-3,
+                           # 60,000 periods at 1 kHz: one minute with three periods over 5 ms
+                           'periods': 60000, 'long_periods': 3},
             'plant': {'rate_hz': 1000.0, 'late_share': 0.01}},
         'metrics': {'bound_held': True, 'max_abs_error_after_T1': 6e-5,
                     'rms_error_after_T1': 3e-5}}
     cpu = {'nodes': {'plant': {'cores': 0.3}}, 'total': {'cores': 1.25}}
+    host = {'steal_ms_per_s': 1.5, 'softirq_share': 0.031, 'spans_with_steal': 1,
+            'spans': [{'start': 0.0, 'length': 0.0532, 'steal': 0.04},
+                      {'start': 1.0, 'length': 0.006, 'steal': 0.0}]}
     got = _by_name(graph_figures('graph events', analysis, cpu, {'lost': 0},
-                                 {'max_abs_error_after_T1': 3e-5, 'rms_error_after_T1': 1e-5}))
+                                 {'max_abs_error_after_T1': 3e-5, 'rms_error_after_T1': 1e-5},
+                                 host))
+    analysis['loop_timing']['controller']['rate_hz'] = 1000.0
+    gaps = graph_figures('g', analysis, cpu, None, None, host)
+    gaps = _by_name(gaps)['controller: periods over 5 ms, per minute']
+    assert gaps.value == pytest.approx(3.0) and gaps.ok is False  # target: at most 2
+    assert got['host: steal (all CPUs), ms per s'].value == 1.5
+    assert got['host: softirq (all CPUs), % of one CPU'].value == pytest.approx(3.1)
+    assert got['controller: longest period over 5 ms / host steal in it, ms'].value == (
+        '53.2 / 40')
+    assert got['controller: periods over 5 ms with host steal >= half their length'].value == 1
+    assert _by_name(graph_figures('g', analysis, cpu, None, None))[
+        'host: steal (all CPUs), ms per s'].value is None
     within = got['controller: periods within 1.2x nominal, %']
     assert abs(within.value - 99.6) < 1e-9 and within.ok is True
     assert got['state-to-command latency p99, ms'].ok is True

@@ -17,6 +17,10 @@ key                        meaning
 ``late_share``             late periods / periods (None without a nominal period)
 ``input_age_p50|p99|max``  ``time`` minus the stamp of the input used, s (free-running)
 ``latency_p50|p99|max``    joint-state stamp to torque_command publish, s (controller)
+``long_periods``           periods longer than ``long_period`` (5 ms: a command gap)
+``long_period_spans``      the first :data:`MAX_LISTED_SPANS` of them as ``[start, end]``
+                           (``time`` of the period's end minus its length; system clock,
+                           s); None without a ``time`` column
 =========================  ==============================================================
 
 Each distribution also has ``_min``, ``_mean`` and ``_samples`` (finite values used): a
@@ -37,6 +41,10 @@ import numpy.ma  # noqa: F401
 
 #: A control period longer than this many nominal periods is late (issue 6's target).
 LATE_FACTOR = 1.2
+#: A period longer than this, s, is a long one: issue 14 counts command gaps over 5 ms.
+LONG_PERIOD = 0.005
+#: At most this many long periods are listed with their spans (the count is complete).
+MAX_LISTED_SPANS = 100
 #: Columns whose distribution is reported, besides ``period``.
 DISTRIBUTIONS = ('input_age', 'latency')
 
@@ -89,8 +97,9 @@ def loop_timing_statistics(columns: Mapping[str, np.ndarray], nominal_period: fl
         JSON types only (floats, ints, None).
 
     """
-    period = np.asarray(columns.get('period', ()), dtype=float)
-    period = period[np.isfinite(period) & (period > 0)]
+    every_period = np.asarray(columns.get('period', ()), dtype=float)
+    valid_period = np.isfinite(every_period) & (every_period > 0)
+    period = every_period[valid_period]
     out: dict[str, Any] = {'periods': int(period.size),
                            'rate_hz': float(1.0 / period.mean()) if period.size else None,
                            'nominal_period': nominal_period}
@@ -100,6 +109,15 @@ def loop_timing_statistics(columns: Mapping[str, np.ndarray], nominal_period: fl
     late = late_periods(period, nominal_period, late_factor) if valid else None
     out.update({'late_factor': late_factor, 'late_periods': late,
                 'late_share': late / period.size if valid else None})
+    long = valid_period & (every_period > LONG_PERIOD)
+    out['long_periods'] = int(np.count_nonzero(long))
+    end = np.asarray(columns.get('time', ()), dtype=float)
+    if end.shape == every_period.shape:
+        index = np.nonzero(long)[0][:MAX_LISTED_SPANS]
+        out['long_period_spans'] = [[float(end[i] - every_period[i]), float(end[i])]
+                                    for i in index]
+    else:
+        out['long_period_spans'] = None
     for name in DISTRIBUTIONS:
         if name in columns:
             out.update(distribution(columns[name], name))

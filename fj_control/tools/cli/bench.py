@@ -22,7 +22,9 @@ Sections (``fj-bench [SECTION ...]``, default all that need no DDS: core offline
   latency and late share (from the bag's ``loop_timing``, via fj-analyze), CPU per node and
   in total (fj-run's ``cpu.json``), recorded messages lost (the recorder's ``recording``
   record: sequence gaps and received-but-not-written), tracking metrics as a ratio to
-  ``fj-simulate`` of the same config over the same controlled time;
+  ``fj-simulate`` of the same config over the same controlled time, the controller's periods
+  over 5 ms per minute, and what the host took meanwhile (:mod:`fj_control.tools.hoststat`:
+  steal and softirq time from ``/proc/stat``, and the steal inside each period over 5 ms);
 - ``lockstep``: steps per second of ``fj-run --lockstep --duration S`` (``--lockstep-duration``,
   5 s), recorded (the plant's loop_timing rate), separate and ``--composed``;
 - ``live`` (not in CI): the default, free-running with the real-time options and recorded
@@ -76,6 +78,7 @@ from fj_control.config.resources import config_dir
 from fj_control.config.schema import REGISTRY
 from fj_control.config.topics import TIMED_NODES
 from fj_control.core.signals import JointMeasurement, Reference
+from fj_control.tools.hoststat import host_summary, HostSampler
 
 #: Graph variants: fj-run arguments of each (the executor of every node, or the four nodes
 #: composed in one container process with the events executor; ``_rt``: with fj-run's
@@ -341,8 +344,8 @@ def _offline_metrics(files: list[str], duration: float) -> dict[str, Any]:
 
 
 def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any] | None,
-                  loss: Mapping[str, Any] | None, offline: Mapping[str, Any] | None
-                  ) -> list[Figure]:
+                  loss: Mapping[str, Any] | None, offline: Mapping[str, Any] | None,
+                  host: Mapping[str, Any] | None = None) -> list[Figure]:
     """
     Compute the figures of one free-running graph run.
 
@@ -358,6 +361,9 @@ def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any
         :func:`recording_loss` of the bag's ``recording`` record.
     offline
         fj-simulate's metrics for the same config over the same controlled time.
+    host
+        :func:`fj_control.tools.hoststat.host_summary` of the run, against the controller's
+        long periods.
 
     """
     out: list[Figure] = []
@@ -374,6 +380,11 @@ def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any
     plant_share = timing.get('plant', {}).get('late_share')
     out.append(figure(label, 'plant: periods within 1.2x nominal, %',
                       None if plant_share is None else 100.0 * (1.0 - plant_share)))
+    long, periods, rate = ctl.get('long_periods'), ctl.get('periods'), ctl.get('rate_hz')
+    minutes = periods / rate / 60.0 if periods and rate else None
+    out.append(figure(label, 'controller: periods over 5 ms, per minute',
+                      None if long is None or not minutes else long / minutes, '<=', 2.0))
+    out.extend(host_figures(label, host))
     out.append(figure(label, 'state-to-command latency p50 / p99 / max, ms', None,
                       shown=triple(ctl, 'latency')))
     p99 = ctl.get('latency_p99')
@@ -392,6 +403,24 @@ def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any
         ratio = got / ref if got is not None and ref else None
         out.append(figure(label, f'{key}: graph / fj-simulate', ratio, '<=', 2.0))
     return out
+
+
+def host_figures(label: str, host: Mapping[str, Any] | None) -> list[Figure]:
+    """Return the host's share of a run (:mod:`fj_control.tools.hoststat`) and its long periods."""
+    host = host or {}
+    steal, softirq = host.get('steal_ms_per_s'), host.get('softirq_share')
+    spans = host.get('spans') or []
+    longest = max(spans, key=lambda r: r['length'], default=None)
+    return [
+        figure(label, 'host: steal (all CPUs), ms per s', steal),
+        figure(label, 'host: softirq (all CPUs), % of one CPU',
+               None if softirq is None else 100.0 * softirq),
+        figure(label, 'controller: periods over 5 ms with host steal >= half their length',
+               host.get('spans_with_steal') if spans else None),
+        figure(label, 'controller: longest period over 5 ms / host steal in it, ms', None,
+               shown=None if longest is None else
+               f'{1e3 * longest["length"]:.1f} / {1e3 * longest["steal"]:.0f}'),
+    ]
 
 
 def start_hog(processes: int, seconds: float) -> list[subprocess.Popen]:
@@ -421,7 +450,9 @@ def _graph_run(args: argparse.Namespace, variant: str, tmp: Path,
     log = tmp / f'{name}.log'
     hogs = start_hog(hog, args.graph_duration + HOG_MARGIN_S)
     try:
-        status, steady = _run_sampling_cpu(cmd, log, args.graph_duration, processes(variant))
+        with HostSampler() as host:
+            status, steady = _run_sampling_cpu(cmd, log, args.graph_duration,
+                                               processes(variant))
     finally:
         stop_hog(hogs)
     if not (record / 'metadata.yaml').is_file():
@@ -436,7 +467,9 @@ def _graph_run(args: argparse.Namespace, variant: str, tmp: Path,
     loss = recording_loss(records['recording']) if 'recording' in records else None
     duration = analysis.get('metrics', {}).get('duration')
     offline = _offline_metrics(files, duration) if duration else None
-    figures = graph_figures(label, analysis, cpu, loss, offline)
+    spans = analysis.get('loop_timing', {}).get('controller', {}).get('long_period_spans')
+    figures = graph_figures(label, analysis, cpu, loss, offline,
+                            host_summary(host.samples, spans, host.ticks_per_s))
     # After the figures from cpu.json (whole process lives): the steady state.
     at = next(i for i, f in enumerate(figures) if f.name == 'CPU total, cores') + 1
     figures[at:at] = [figure(label, 'CPU total in the steady state, cores',
