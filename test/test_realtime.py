@@ -368,6 +368,10 @@ def test_fj_run_options_and_the_benchmark_variants():
         assert args.realtime and args.composed == composed
         assert bench.processes(variant) == (bench.COMPOSED_PROCESSES if composed
                                             else bench.GRAPH_NODES)
+    # The processes the bench waits for and samples are those fj-run starts for a recording.
+    from fj_control.config.graph import graph
+    started = graph(['config/default.yaml'], record='bag', composed=False)
+    assert sorted(bench.GRAPH_NODES) == sorted(launch.spec.name for launch in started)
     assert not any('--realtime' in bench.VARIANTS[v] for v in ('events', 'composed'))
 
 

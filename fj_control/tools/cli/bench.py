@@ -25,6 +25,9 @@ Sections (``fj-bench [SECTION ...]``, default all that need no DDS: core offline
   ``fj-simulate`` of the same config over the same controlled time, the controller's periods
   over 5 ms per minute, and what the host took meanwhile (:mod:`fj_control.tools.hoststat`:
   steal and softirq time from ``/proc/stat``, and the steal inside each period over 5 ms);
+  with ``--graph-sched-trace S`` also a scheduler trace of S s of each separate-process run
+  (``perf sched record``, where perf is installed and permitted) and, from it, where the
+  controller's command periods go hop by hop (:mod:`fj_control.tools.schedtrace`);
 - ``lockstep``: steps per second of ``fj-run --lockstep --duration S`` (``--lockstep-duration``,
   5 s), recorded (the plant's loop_timing rate), separate and ``--composed``;
 - ``live`` (not in CI): the default, free-running with the real-time options and recorded
@@ -63,6 +66,7 @@ import os
 from pathlib import Path
 import platform
 import select
+import shutil
 import signal
 import statistics
 import subprocess
@@ -73,9 +77,8 @@ from typing import Any
 
 import yaml
 
-from fj_control.config.graph import transport_environment
+from fj_control.config.graph import NODES, RECORDER, transport_environment
 from fj_control.config.resources import config_dir
-from fj_control.config.schema import REGISTRY
 from fj_control.config.topics import TIMED_NODES
 from fj_control.core.signals import JointMeasurement, Reference
 from fj_control.tools.hoststat import host_summary, HostSampler
@@ -107,7 +110,8 @@ while time.monotonic() < end:
 #: stops it as soon as the run has ended.
 HOG_MARGIN_S = 30.0
 TIMED = TIMED_NODES
-GRAPH_NODES = tuple(REGISTRY)
+#: The processes fj-run starts for a recorded graph of separate processes.
+GRAPH_NODES = (*(spec.name for spec in NODES), RECORDER.name)
 #: The processes of a composed graph (:data:`VARIANTS`).
 COMPOSED_PROCESSES = ('container', 'recorder')
 
@@ -448,11 +452,14 @@ def _graph_run(args: argparse.Namespace, variant: str, tmp: Path,
     cmd = _module('fj_control.tools.cli.run', *files, '--duration',
                   f'{args.graph_duration:g}', '--record', str(record), *VARIANTS[variant])
     log = tmp / f'{name}.log'
+    tracer = (SchedTracer(tmp / f'{name}.sched', args.graph_sched_trace)
+              if args.graph_sched_trace > 0 and 'composed' not in variant else None)
     hogs = start_hog(hog, args.graph_duration + HOG_MARGIN_S)
     try:
         with HostSampler() as host:
             status, steady = _run_sampling_cpu(cmd, log, args.graph_duration,
-                                               processes(variant))
+                                               processes(variant),
+                                               tracer.start if tracer else None)
     finally:
         stop_hog(hogs)
     if not (record / 'metadata.yaml').is_file():
@@ -474,9 +481,84 @@ def _graph_run(args: argparse.Namespace, variant: str, tmp: Path,
     at = next(i for i, f in enumerate(figures) if f.name == 'CPU total, cores') + 1
     figures[at:at] = [figure(label, 'CPU total in the steady state, cores',
                              None if steady is None else sum(steady.values()), '<=', 1.2)]
+    if tracer is not None:
+        figures.extend(sched_figures(label, tracer.result()))
     if status != 0:
         figures.append(figure(label, f'fj-run exit status (see {log})', status, '==', 0))
     return figures
+
+
+class SchedTracer:
+    """
+    ``perf sched record`` of ``seconds`` of a graph run (:mod:`fj_control.tools.schedtrace`).
+
+    :meth:`start` (fj-run's pid; called once the run is steady) notes the plant's and the
+    controller's threads and starts perf; :meth:`result` waits for it and returns the
+    :func:`~fj_control.tools.schedtrace.hop_table`, or a ``note`` saying why there is none.
+    """
+
+    def __init__(self, data: Path, seconds: float):
+        self.data, self.seconds = data, seconds
+        self.proc: subprocess.Popen | None = None
+        self.pids: dict[str, int] = {}
+        self.threads: dict[int, tuple[int, str]] = {}
+        self.note = ''
+
+    def start(self, fj_run_pid: int) -> None:
+        """Note the threads of the plant's and controller's processes; start perf."""
+        perf = shutil.which('perf')
+        if perf is None:
+            self.note = 'perf not installed'
+            return
+        self.pids = {n: p for n, p in node_pids(fj_run_pid).items()
+                     if n in ('plant', 'controller')}
+        for pid in self.pids.values():
+            for task in Path(f'/proc/{pid}/task').iterdir():
+                try:
+                    self.threads[int(task.name)] = (pid, (task / 'comm').read_text().strip())
+                except OSError:
+                    continue
+        self.proc = subprocess.Popen(
+            [perf, 'sched', 'record', '-a', '-o', str(self.data), '--', 'sleep',
+             f'{self.seconds:g}'], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE)
+
+    def result(self) -> dict[str, Any]:
+        """Wait for perf; return the hop table of the trace (or ``{'note': why not}``)."""
+        from fj_control.tools.schedtrace import command_chains, hop_table, parse_timehist
+        if self.proc is None:
+            return {'note': self.note or 'the run ended before its steady state'}
+        _, err = self.proc.communicate(timeout=self.seconds + 120)
+        if self.proc.returncode != 0 or len(self.pids) < 2:
+            return {'note': f'perf sched record failed ({self.proc.returncode}): '
+                    f'{err.decode(errors="replace").strip()[-200:]}'}
+        text = subprocess.run(['perf', 'sched', 'timehist', '-w', '-i', str(self.data)],
+                              capture_output=True, text=True, timeout=600).stdout
+        chains = command_chains(parse_timehist(text.splitlines()), self.threads,
+                                self.pids['plant'], self.pids['controller'])
+        return hop_table(chains, 1e-3)
+
+
+def sched_figures(label: str, table: Mapping[str, Any]) -> list[Figure]:
+    """Figures of a :class:`SchedTracer` result: periods late in the trace, and per hop."""
+    if 'note' in table:
+        return [figure(label, f'sched trace: {table["note"]}', None)]
+    from fj_control.tools.schedtrace import HOPS, PLANT_INTERVAL
+    periods, late = table['periods'], table['late']
+    out = [figure(label, 'sched trace: command periods within 1.2x nominal, %',
+                  100.0 * (1.0 - late / periods) if periods else None)]
+    for hop in (PLANT_INTERVAL, *HOPS):
+        h = table['hops'].get(hop)
+        out.append(figure(label, f'sched trace: {hop} p50 / p99 / max, us', None,
+                          shown=None if h is None else
+                          ' / '.join(f'{1e6 * h[k]:.0f}' for k in ('p50', 'p99', 'max'))))
+    if table['late_by_hop']:
+        out.append(figure(label, 'sched trace: late periods by the term that grew most', None,
+                          shown=', '.join(f'{k} {v}' for k, v in table['late_by_hop'].items())))
+        out.append(figure(label, 'sched trace: late periods, mean growth per term, us', None,
+                          shown=', '.join(f'{k} {1e6 * v:+.0f}'
+                                          for k, v in table['late_growth'].items())))
+    return out
 
 
 #: Graph run: CPU is sampled from this long after the start (processes started, discovery
@@ -501,9 +583,14 @@ def steady_cores(first: Mapping[str, tuple[float, int]], last: Mapping[str, tupl
 
 
 def _run_sampling_cpu(cmd: list[str], log: Path, duration: float,
-                      expected: Sequence[str] = GRAPH_NODES
+                      expected: Sequence[str] = GRAPH_NODES,
+                      on_steady: Callable[[int], None] | None = None
                       ) -> tuple[int, dict[str, float] | None]:
-    """Run fj-run; return its status and each process's cores in the steady state (or None)."""
+    """
+    Run fj-run; return its status and each process's cores in the steady state (or None).
+
+    ``on_steady`` is called with fj-run's pid once the steady state starts.
+    """
     samples: list[dict[str, tuple[float, int]]] = []
     with open(log, 'wb') as out:
         run = subprocess.Popen(cmd, env=bench_environment(), stdout=out,
@@ -519,6 +606,8 @@ def _run_sampling_cpu(cmd: list[str], log: Path, duration: float,
                 now = time.monotonic() - start
                 ticks = {node: cpu_ticks(pid) for node, pid in node_pids(run.pid).items()}
                 samples.append({n: (now, t) for n, t in ticks.items() if t is not None})
+                if on_steady is not None and len(samples) == 1:
+                    on_steady(run.pid)
         try:
             status = run.wait(timeout=duration + 180)
         except subprocess.TimeoutExpired:
@@ -1092,6 +1181,10 @@ def main(argv: list[str] | None = None) -> int:
                    help='graph: run every variant once more beside N busy processes (nice 0, '
                    'each ending by itself after the run; default one per CPU, 0: no hog '
                    'runs)')
+    p.add_argument('--graph-sched-trace', type=float, default=0.0, metavar='S',
+                   help='graph: trace the scheduler (perf sched record) for S s of every '
+                   'separate-process run, from its steady state on, and print where the '
+                   "controller's command periods go, hop by hop (default 0: no trace)")
     p.add_argument('--keep', metavar='DIR', help='graph: keep the bags and logs in DIR')
     p.add_argument('--lockstep-duration', type=float, default=5.0,
                    help='lockstep: simulated seconds (default 5)')
