@@ -62,6 +62,7 @@ import argparse
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 import json
+import math
 import os
 from pathlib import Path
 import platform
@@ -198,6 +199,27 @@ def section(name: str):
         SECTIONS[name] = fn
         return fn
     return wrap
+
+
+#: Iterations of :func:`machine_speed`'s loop.
+SPEED_LOOP = 2_000_000
+
+
+def machine_speed(iterations: int = SPEED_LOOP) -> float:
+    """
+    Return the seconds a fixed pure-Python loop takes now (best of 3).
+
+    On a virtual machine the same work takes up to twice as long in one hour as in another
+    (docs/performance.md); printed beside a run's figures, it says which phase they are from.
+    """
+    best = math.inf
+    for _ in range(3):
+        start = time.perf_counter()
+        total = 0
+        for i in range(iterations):
+            total += i
+        best = min(best, time.perf_counter() - start)
+    return best
 
 
 def bench_environment(base: Mapping[str, str] | None = None) -> dict[str, str]:
@@ -452,6 +474,7 @@ def _graph_run(args: argparse.Namespace, variant: str, tmp: Path,
     cmd = _module('fj_control.tools.cli.run', *files, '--duration',
                   f'{args.graph_duration:g}', '--record', str(record), *VARIANTS[variant])
     log = tmp / f'{name}.log'
+    speed = machine_speed()
     tracer = (SchedTracer(tmp / f'{name}.sched', args.graph_sched_trace)
               if args.graph_sched_trace > 0 and 'composed' not in variant else None)
     hogs = start_hog(hog, args.graph_duration + HOG_MARGIN_S)
@@ -475,8 +498,10 @@ def _graph_run(args: argparse.Namespace, variant: str, tmp: Path,
     duration = analysis.get('metrics', {}).get('duration')
     offline = _offline_metrics(files, duration) if duration else None
     spans = analysis.get('loop_timing', {}).get('controller', {}).get('long_period_spans')
-    figures = graph_figures(label, analysis, cpu, loss, offline,
-                            host_summary(host.samples, spans, host.ticks_per_s))
+    figures = [figure(label, f'machine: {SPEED_LOOP:,}-step Python loop before the run, ms',
+                      1e3 * speed),
+               *graph_figures(label, analysis, cpu, loss, offline,
+                              host_summary(host.samples, spans, host.ticks_per_s))]
     # After the figures from cpu.json (whole process lives): the steady state.
     at = next(i for i, f in enumerate(figures) if f.name == 'CPU total, cores') + 1
     figures[at:at] = [figure(label, 'CPU total in the steady state, cores',
