@@ -264,3 +264,19 @@ def test_lockstep_runs_each_layout_without_and_with_the_realtime_options(monkeyp
     rate = {f.section: (f.value, f.ok) for f in figures if f.name.startswith('steps per second')}
     assert rate == {'lockstep': (700.0, False), 'lockstep composed': (1600.0, False),
                     'lockstep rt': (1600.0, True), 'lockstep composed rt': (2600.0, True)}
+
+
+def test_sched_trace_figures_from_a_given_table():
+    from fj_control.tools.schedtrace import HOPS, PLANT_INTERVAL
+    hops = {h: {'p50': 2.5e-4, 'p99': 4.5e-4, 'max': 1.5e-3} for h in (*HOPS, PLANT_INTERVAL)}
+    table = {'periods': 1000, 'late': 30, 'late_from_work': 12, 'hops': hops,
+             'late_by_hop': {PLANT_INTERVAL: 5, **dict.fromkeys(HOPS, 5)},
+             'late_growth': {PLANT_INTERVAL: 4e-5, **dict.fromkeys(HOPS, 6e-5)}}
+    got = _by_name(bench.sched_figures('g', table))
+    assert got['sched trace: command periods within 1.2x nominal, %'].value == pytest.approx(97.0)
+    assert got['sched trace: periods late from the work alone, %'].value == pytest.approx(1.2)
+    assert got['sched trace: main work p50 / p99 / max, us'].value == '250 / 450 / 1500'
+    assert got['sched trace: late periods, mean growth per term, us'].value.startswith(
+        'plant wake interval +40, plant work +60')
+    assert [f.name for f in bench.sched_figures('g', {'note': 'perf not installed'})] == [
+        'sched trace: perf not installed']

@@ -16,6 +16,7 @@ from fj_control.tools.schedtrace import (
     HOPS,
     parse_timehist,
     PLANT_INTERVAL,
+    WORK_HOPS,
 )
 
 PLANT, PLANT_RX, CTL, CTL_RX, EST_RX = 100, 101, 200, 201, 301
@@ -75,6 +76,8 @@ def test_a_late_period_is_put_down_to_the_hop_that_grew(late_hop):
     chains = command_chains(parse_timehist(_trace(late_hop=late_hop)), THREADS, PLANT, CTL)
     table = hop_table(chains, 1e-3)
     assert table['periods'] == 9 and table['late'] == 1  # 1.48 ms, then 0.52 ms: not late
+    # Late from the work alone only where the grown hop is a thread's work, not a wait.
+    assert table['late_from_work'] == (1 if HOPS[late_hop] in WORK_HOPS else 0)
     assert table['late_by_hop'][HOPS[late_hop]] == 1
     assert sum(table['late_by_hop'].values()) == 1
     # The terms add up to the excess over the nominal period: 480 us, all in one hop.
@@ -92,6 +95,7 @@ def test_a_late_wake_up_of_the_plant_is_its_own_term():
                            for i, line in enumerate(lines[2:], start=2)]
     table = hop_table(command_chains(parse_timehist(shifted), THREADS, PLANT, CTL), 1e-3)
     assert table['late'] == 1 and table['late_by_hop'][PLANT_INTERVAL] == 1
+    assert table['late_from_work'] == 0
     assert table['late_growth'][PLANT_INTERVAL] == pytest.approx(400e-6, abs=1e-9)
 
 
@@ -103,5 +107,5 @@ def _shift(line, dt):
 def test_a_trace_without_the_chain_gives_an_empty_table():
     chains = command_chains(parse_timehist(_trace()[:2]), THREADS, PLANT, CTL)
     assert chains.shape == (0, 6)
-    assert hop_table(chains, 1e-3) == {'periods': 0, 'late': 0, 'hops': {},
-                                       'late_by_hop': {}, 'late_growth': {}}
+    assert hop_table(chains, 1e-3) == {'periods': 0, 'late': 0, 'late_from_work': 0,
+                                       'hops': {}, 'late_by_hop': {}, 'late_growth': {}}

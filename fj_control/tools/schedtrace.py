@@ -44,6 +44,8 @@ import numpy as np
 
 #: The hops of the module table, in chain order.
 HOPS = ('plant work', 'receive delay', 'receive work', 'main delay', 'main work')
+#: The hops that are a thread's own work (the others are waits: scheduling delays, the timer).
+WORK_HOPS = ('plant work', 'receive work', 'main work')
 #: The interval between two starts of the plant's main thread (its timer's wake-up).
 PLANT_INTERVAL = 'plant wake interval'
 
@@ -138,14 +140,17 @@ def hop_table(chains: np.ndarray, nominal_period: float, late_factor: float = 1.
     -------
     dict
         ``periods`` (command periods), ``late`` (longer than ``late_factor`` nominal),
+        ``late_from_work`` (periods whose work hops, :data:`WORK_HOPS`, grew by more than the
+        slack ``(late_factor - 1)`` nominal over the period before: late even if every wait
+        had stayed as it was),
         ``hops``: name -> ``p50``, ``p99``, ``max`` (s) for :data:`HOPS` and
         :data:`PLANT_INTERVAL`; over the late periods, ``late_by_hop``: name -> how many
         grew most in that term, and ``late_growth``: name -> the term's mean (s; the terms
         add up to the mean excess over the nominal period).
 
     """
-    out: dict[str, Any] = {'periods': 0, 'late': 0, 'hops': {}, 'late_by_hop': {},
-                           'late_growth': {}}
+    out: dict[str, Any] = {'periods': 0, 'late': 0, 'late_from_work': 0, 'hops': {},
+                           'late_by_hop': {}, 'late_growth': {}}
     if len(chains) < 2:
         return out
     chains = chains[np.argsort(chains[:, 5])]
@@ -157,6 +162,11 @@ def hop_table(chains: np.ndarray, nominal_period: float, late_factor: float = 1.
     period = np.diff(chains[:, 5])
     late = np.nonzero(period > late_factor * nominal_period)[0] + 1  # rows ending late
     out['periods'], out['late'] = int(period.size), int(late.size)
+    # Periods the work alone would make late: with every wait (the plant's timer, both
+    # scheduling delays) exactly as in the period before, the excess is the work's change.
+    work_change = sum(np.diff(hops[n]) for n in WORK_HOPS)
+    out['late_from_work'] = int(np.count_nonzero(work_change > (late_factor - 1.0)
+                                                 * nominal_period))
     if late.size:
         # period[k-1] - nominal = (wake interval - nominal) + sum of the hops' changes
         growth = np.stack([wake_interval[late - 1] - nominal_period]

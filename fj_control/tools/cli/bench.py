@@ -571,7 +571,9 @@ def sched_figures(label: str, table: Mapping[str, Any]) -> list[Figure]:
     from fj_control.tools.schedtrace import HOPS, PLANT_INTERVAL
     periods, late = table['periods'], table['late']
     out = [figure(label, 'sched trace: command periods within 1.2x nominal, %',
-                  100.0 * (1.0 - late / periods) if periods else None)]
+                  100.0 * (1.0 - late / periods) if periods else None),
+           figure(label, 'sched trace: periods late from the work alone, %',
+                  100.0 * table['late_from_work'] / periods if periods else None)]
     for hop in (PLANT_INTERVAL, *HOPS):
         h = table['hops'].get(hop)
         out.append(figure(label, f'sched trace: {hop} p50 / p99 / max, us', None,
