@@ -538,7 +538,11 @@ class SchedTracer:
         self.pids = {n: p for n, p in node_pids(fj_run_pid).items()
                      if n in ('plant', 'controller')}
         for pid in self.pids.values():
-            for task in Path(f'/proc/{pid}/task').iterdir():
+            try:
+                tasks = list(Path(f'/proc/{pid}/task').iterdir())
+            except OSError:
+                continue  # exited meanwhile: result() says the chain is not there
+            for task in tasks:
                 try:
                     self.threads[int(task.name)] = (pid, (task / 'comm').read_text().strip())
                 except OSError:
