@@ -280,3 +280,44 @@ def test_sched_trace_figures_from_a_given_table():
         'plant wake interval +40, plant work +60')
     assert [f.name for f in bench.sched_figures('g', {'note': 'perf not installed'})] == [
         'sched trace: perf not installed']
+
+
+def test_answered_share_and_the_gap_targets_idle_and_beside_the_hog():
+    analysis = {'loop_timing': {
+        'controller': {'rate_hz': 994.0, 'period_max': 0.0201, 'periods': 60000,
+                       'long_periods': 2},
+        'plant': {'rate_hz': 1000.0}}}
+    idle = _by_name(graph_figures('g', analysis, None, None, None))
+    hog = _by_name(graph_figures('g + hog', analysis, None, None, None, beside_hog=True))
+    answered = "controller: samples answered (its rate / the plant's), %"
+    assert idle[answered].value == pytest.approx(99.4)
+    assert idle[answered].ok is False and hog[answered].ok is True  # 99.5 idle, 99 beside
+    assert idle['controller: periods over 5 ms, per minute'].ok is True  # 2 in one minute
+    assert 'controller: longest period, ms' not in idle
+    assert hog['controller: longest period, ms'].value == pytest.approx(20.1)
+    assert hog['controller: longest period, ms'].ok is False  # over 20 ms
+    assert 'controller: periods over 5 ms, per minute' not in hog
+
+
+def test_a_json_report_renders_as_one_markdown_table_with_ratios_to_a_baseline():
+    def fig(section, name, value, target='', ok=None):
+        return {'section': section, 'name': name, 'value': value, 'target': target, 'ok': ok}
+    report = {'machine': 'x86_64, 2 CPUs', 'sections': ['graph'], 'commit': 'abc1234',
+              'date': '2026-12-25 09:00 UTC',
+              'figures': [fig('graph rt', 'CPU total, cores', 1.5, '<= 1.2', False),
+                          fig('graph rt + hog', 'CPU total, cores', 1.1, '<= 1.2', True),
+                          fig('graph rt', 'period p50 / p99 / max, ms', '1 / 1.3 / 4'),
+                          fig('graph rt + hog', 'bound held', True)]}
+    baseline = {'commit': 'old0001', 'date': '2026-12-22 10:00 UTC',
+                'figures': [fig('graph rt', 'CPU total, cores', 1.2)]}
+    lines = bench.render_markdown(report, baseline).splitlines()
+    assert lines[0] == ('## fj-bench graph — commit abc1234, date 2026-12-25 09:00 UTC, '
+                        'x86_64, 2 CPUs')
+    assert lines[2] == 'Ratios (x) to commit old0001, date 2026-12-22 10:00 UTC.'
+    assert lines[4:6] == ['| figure | graph rt | graph rt + hog | target |', '|---|---|---|---|']
+    assert lines[6] == '| CPU total, cores | 1.5 (x1.25) missed | 1.1 | <= 1.2 |'
+    assert lines[7] == '| period p50 / p99 / max, ms | 1 / 1.3 / 4 |  |  |'
+    assert lines[8] == '| bound held |  | yes |  |'
+    older = bench.render_markdown({'figures': []}).splitlines()[0]
+    assert older == ('## fj-bench  — commit not recorded, date not recorded, machine not '
+                     'recorded')

@@ -53,7 +53,10 @@ Sections (``fj-bench [SECTION ...]``, default all that need no DDS: core offline
 Every DDS process is started with the environment of ``scripts/env.sh``, set here
 (localhost discovery, Fast DDS, a ``ROS_DOMAIN_ID`` of this bench's own: ``FJ_DOMAIN_ID`` or
 one derived from its process id), whatever the caller's shell has. ``--json PATH`` writes the
-figures as JSON. Run it on an otherwise idle machine: the figures are wall-clock times.
+figures as JSON, with the machine, the commit and the date; ``fj-bench --render PATH
+[--baseline OLDER]`` runs nothing and prints such a file as the Markdown section of
+docs/performance.md, each figure with its ratio to the older file's. Run it on an otherwise
+idle machine: the figures are wall-clock times.
 """
 
 from __future__ import annotations
@@ -61,6 +64,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
+import datetime
 import json
 import math
 import os
@@ -371,7 +375,8 @@ def _offline_metrics(files: list[str], duration: float) -> dict[str, Any]:
 
 def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any] | None,
                   loss: Mapping[str, Any] | None, offline: Mapping[str, Any] | None,
-                  host: Mapping[str, Any] | None = None) -> list[Figure]:
+                  host: Mapping[str, Any] | None = None, beside_hog: bool = False
+                  ) -> list[Figure]:
     """
     Compute the figures of one free-running graph run.
 
@@ -390,6 +395,10 @@ def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any
     host
         :func:`fj_control.tools.hoststat.host_summary` of the run, against the controller's
         long periods.
+    beside_hog
+        The run had the CPU hog beside it: issue 14's targets for that case (99 % answered,
+        no gap over 20 ms) instead of the idle ones (99.5 %, at most 2 gaps over 5 ms a
+        minute).
 
     """
     out: list[Figure] = []
@@ -400,6 +409,12 @@ def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any
         out.append(figure(label, f'{node}: period p50 / p99 / max, ms', None,
                           shown=triple(t, 'period')))
     ctl = timing.get('controller', {})
+    # The controller steps once per new joint state, so its rate over the plant's is the
+    # share of the driver's samples answered by a command.
+    plant_rate, ctl_rate = timing.get('plant', {}).get('rate_hz'), ctl.get('rate_hz')
+    out.append(figure(label, "controller: samples answered (its rate / the plant's), %",
+                      100.0 * ctl_rate / plant_rate if ctl_rate and plant_rate else None,
+                      '>=', 99.0 if beside_hog else 99.5))
     share = ctl.get('late_share')
     out.append(figure(label, 'controller: periods within 1.2x nominal, %',
                       None if share is None else 100.0 * (1.0 - share), '>=', 99.5))
@@ -408,8 +423,13 @@ def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any
                       None if plant_share is None else 100.0 * (1.0 - plant_share)))
     long, periods, rate = ctl.get('long_periods'), ctl.get('periods'), ctl.get('rate_hz')
     minutes = periods / rate / 60.0 if periods and rate else None
-    out.append(figure(label, 'controller: periods over 5 ms, per minute',
-                      None if long is None or not minutes else long / minutes, '<=', 2.0))
+    if beside_hog:
+        longest = ctl.get('period_max')
+        out.append(figure(label, 'controller: longest period, ms',
+                          None if longest is None else 1e3 * longest, '<=', 20.0))
+    else:
+        out.append(figure(label, 'controller: periods over 5 ms, per minute',
+                          None if long is None or not minutes else long / minutes, '<=', 2.0))
     out.extend(host_figures(label, host))
     out.append(figure(label, 'state-to-command latency p50 / p99 / max, ms', None,
                       shown=triple(ctl, 'latency')))
@@ -501,7 +521,8 @@ def _graph_run(args: argparse.Namespace, variant: str, tmp: Path,
     figures = [figure(label, f'machine: {SPEED_LOOP:,}-step Python loop before the run, ms',
                       1e3 * speed),
                *graph_figures(label, analysis, cpu, loss, offline,
-                              host_summary(host.samples, spans, host.ticks_per_s))]
+                              host_summary(host.samples, spans, host.ticks_per_s),
+                              beside_hog=hog > 0)]
     # After the figures from cpu.json (whole process lives): the steady state.
     at = next(i for i, f in enumerate(figures) if f.name == 'CPU total, cores') + 1
     figures[at:at] = [figure(label, 'CPU total in the steady state, cores',
@@ -1249,7 +1270,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--live-params', nargs='+', metavar='FILE',
                    help='live: params files (default config/default.yaml)')
     p.add_argument('--json', type=Path, metavar='PATH', help='also write the figures as JSON')
+    p.add_argument('--render', type=Path, metavar='JSON',
+                   help='run nothing: print the figures of a --json file as a Markdown '
+                   'section (docs/performance.md)')
+    p.add_argument('--baseline', type=Path, metavar='JSON',
+                   help='with --render: an earlier --json file; each figure also shows its '
+                   'ratio to the same figure there')
     args = p.parse_args(argv)
+    if args.render:
+        try:
+            report = json.loads(args.render.read_text())
+            baseline = json.loads(args.baseline.read_text()) if args.baseline else None
+        except (OSError, ValueError) as exc:
+            print(f'fj-bench: cannot read a --json file: {exc}', file=sys.stderr)
+            return 2
+        print(render_markdown(report, baseline), end='')
+        return 0
     chosen = args.sections or ['core', 'offline', 'analysis']
     unknown = [s for s in chosen if s not in SECTIONS]
     if unknown:
@@ -1260,6 +1296,7 @@ def main(argv: list[str] | None = None) -> int:
                f'{platform.python_implementation()} {platform.python_version()}, '
                f'{platform.system()} {platform.release()}')
     print(f'machine: {machine}', flush=True)
+    started = datetime.datetime.now(datetime.UTC)
     figures: list[Figure] = []
     for name in chosen:
         start = time.perf_counter()
@@ -1269,10 +1306,66 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
     print('\n'.join(format_table(figures)))
     if args.json:
-        args.json.write_text(json.dumps({'machine': machine, 'sections': chosen,
-                                         'figures': [asdict(f) for f in figures]},
-                                        indent=2) + '\n')
+        args.json.write_text(json.dumps(
+            {'machine': machine, 'sections': chosen, 'commit': source_commit(),
+             'date': started.strftime('%Y-%m-%d %H:%M UTC'),
+             'figures': [asdict(f) for f in figures]}, indent=2) + '\n')
     return 0
+
+
+def source_commit() -> str | None:
+    """Return the short commit of the package's git checkout (None outside one)."""
+    try:
+        out = subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], capture_output=True,
+                             text=True, timeout=10, cwd=Path(__file__).resolve().parent)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def _ratio(value: Any, base: Any) -> str:
+    numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (value, base))
+    return f' (x{value / base:.2f})' if numbers and base else ''
+
+
+def render_markdown(report: Mapping[str, Any], baseline: Mapping[str, Any] | None = None
+                    ) -> str:
+    """
+    Render a ``--json`` report as a Markdown section: a heading, then one table.
+
+    The heading names the sections, the commit, the date and the machine (an older report
+    without commit or date says so). One row per figure name, in the report's order; one
+    column per report section (``graph rt``, ``graph rt + hog 2``: the side-by-side variants),
+    then the target. A missed target is marked ``missed``; with ``baseline`` every number
+    that the baseline has under the same section and name also shows the ratio to it.
+    """
+    figures = report.get('figures', [])
+    columns = list(dict.fromkeys(f['section'] for f in figures))
+    names = list(dict.fromkeys(f['name'] for f in figures))
+    cell = {(f['section'], f['name']): f for f in figures}
+    base = {(f['section'], f['name']): f['value'] for f in (baseline or {}).get('figures', [])}
+    commit, date = report.get('commit') or 'not recorded', report.get('date') or 'not recorded'
+    title = (f"## fj-bench {' '.join(report.get('sections', []))} — commit {commit}, "
+             f"date {date}, {report.get('machine', 'machine not recorded')}")
+    lines = [title, '']
+    if baseline is not None:
+        lines += [f"Ratios (x) to commit {baseline.get('commit') or 'not recorded'}, "
+                  f"date {baseline.get('date') or 'not recorded'}.", '']
+    lines += ['| figure | ' + ' | '.join(columns) + ' | target |',
+              '|---' * (len(columns) + 2) + '|']
+    for name in names:
+        row = []
+        for column in columns:
+            f = cell.get((column, name))
+            if f is None:
+                row.append('')
+                continue
+            text = fmt_value(f['value']) + _ratio(f['value'], base.get((column, name)))
+            row.append(text + (' missed' if f.get('ok') is False else ''))
+        target = next((cell[(c, name)]['target'] for c in columns
+                       if (c, name) in cell and cell[(c, name)].get('target')), '')
+        lines.append(f'| {name} | ' + ' | '.join(row) + f' | {target} |')
+    return '\n'.join(lines) + '\n'
 
 
 if __name__ == '__main__':
