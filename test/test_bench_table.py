@@ -319,9 +319,10 @@ def test_a_json_report_renders_as_one_markdown_table_with_ratios_to_a_baseline()
     assert lines[7] == '| period p50 / p99 / max, ms | 1 / 1.3 / 4 |  |  |'
     assert lines[8] == '| bound held |  | yes |  |'
     steps = [fig('lockstep', 'steps/s', 1050.0, '>= 1500', False),
-             fig('lockstep composed', 'steps/s', 2700.0, '>= 2500', True)]
+             fig('lockstep composed', 'steps/s', 2700.0, '>= 2500', True),
+             fig('lockstep rt', 'steps/s', 1579.0, '>= 1500', True)]
     assert bench.render_markdown({'figures': steps}).splitlines()[4] == (
-        '| steps/s | 1050 missed | 2700 | >= 1500 / >= 2500 |')
+        '| steps/s | 1050 missed | 2700 | 1579 | >= 1500 / >= 2500 |')
     older = bench.render_markdown({'figures': []}).splitlines()[0]
     assert older == ('## fj-bench  — commit not recorded, date not recorded, machine not '
                      'recorded')

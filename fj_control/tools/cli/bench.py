@@ -1336,7 +1336,7 @@ def render_markdown(report: Mapping[str, Any], baseline: Mapping[str, Any] | Non
     The heading names the sections, the commit, the date and the machine (an older report
     without commit or date says so). One row per figure name, in the report's order; one
     column per report section (``graph rt``, ``graph rt + hog 2``: the side-by-side variants),
-    then the target (each column's, in order, where they differ). A missed target is marked
+    then the targets (each once, in column order, where they differ). A missed target is marked
     ``missed``; with ``baseline`` every number that the baseline has under the same section
     and name also shows the ratio to it.
     """
@@ -1363,11 +1363,11 @@ def render_markdown(report: Mapping[str, Any], baseline: Mapping[str, Any] | Non
                 continue
             text = fmt_value(f['value']) + _ratio(f['value'], base.get((column, name)))
             row.append(text + (' missed' if f.get('ok') is False else ''))
-        targets = [cell[(c, name)].get('target', '') for c in columns if (c, name) in cell]
-        # One target for the row, or each column's in column order where they differ
-        # (lockstep: 1,500 steps/s separate, 2,500 composed).
-        target = (' / '.join(t or '-' for t in targets) if len(set(targets)) > 1
-                  else targets[0] if targets else '')
+        # The row's targets, each once, in the order the columns first have them (answered:
+        # 99.5 % idle, then 99 % beside the hog; lockstep: 1,500 separate, 2,500 composed).
+        targets = dict.fromkeys(cell[(c, name)].get('target', '') for c in columns
+                                if (c, name) in cell and cell[(c, name)].get('target'))
+        target = ' / '.join(targets)
         lines.append(f'| {name} | ' + ' | '.join(row) + f' | {target} |')
     return '\n'.join(lines) + '\n'
 
