@@ -213,8 +213,8 @@ def machine_speed(iterations: int = SPEED_LOOP) -> float:
     """
     Return the seconds a fixed pure-Python loop takes now (best of 3).
 
-    On a virtual machine the same work takes up to twice as long in one hour as in another
-    (docs/performance.md); printed beside a run's figures, it says which phase they are from.
+    The machine's speed when a run starts: printed beside the run's figures, it tells runs
+    made in different speed phases of a virtual machine apart (docs/performance.md).
     """
     best = math.inf
     for _ in range(3):
