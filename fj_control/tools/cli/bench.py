@@ -549,11 +549,11 @@ class SchedTracer:
         self.pids: dict[str, int] = {}
         self.threads: dict[int, tuple[int, str]] = {}
         self.note = ''
+        self.perf = shutil.which('perf')
 
     def start(self, fj_run_pid: int) -> None:
         """Note the threads of the plant's and controller's processes; start perf."""
-        perf = shutil.which('perf')
-        if perf is None:
+        if self.perf is None:
             self.note = 'perf not installed'
             return
         self.pids = {n: p for n, p in node_pids(fj_run_pid).items()
@@ -569,7 +569,7 @@ class SchedTracer:
                 except OSError:
                     continue
         self.proc = subprocess.Popen(
-            [perf, 'sched', 'record', '-a', '-o', str(self.data), '--', 'sleep',
+            [self.perf, 'sched', 'record', '-a', '-o', str(self.data), '--', 'sleep',
              f'{self.seconds:g}'], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE)
 
@@ -578,19 +578,27 @@ class SchedTracer:
         from fj_control.tools.schedtrace import command_chains, hop_table, parse_timehist
         if self.proc is None:
             return {'note': self.note or 'the run ended before its steady state'}
-        _, err = self.proc.communicate(timeout=self.seconds + 120)
+        try:
+            _, err = self.proc.communicate(timeout=self.seconds + 120)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            return {'note': f'perf sched record did not end within {self.seconds + 120:g} s'}
         if self.proc.returncode != 0 or len(self.pids) < 2:
             return {'note': f'perf sched record failed ({self.proc.returncode}): '
                     f'{err.decode(errors="replace").strip()[-200:]}'}
-        text = subprocess.run(['perf', 'sched', 'timehist', '-w', '-i', str(self.data)],
-                              capture_output=True, text=True, timeout=600).stdout
+        try:
+            text = subprocess.run([self.perf, 'sched', 'timehist', '-w', '-i', str(self.data)],
+                                  capture_output=True, text=True, timeout=600).stdout
+        except subprocess.TimeoutExpired:
+            return {'note': 'perf sched timehist did not end within 600 s'}
         chains = command_chains(parse_timehist(text.splitlines()), self.threads,
                                 self.pids['plant'], self.pids['controller'])
         return hop_table(chains, 1e-3)
 
 
 def sched_figures(label: str, table: Mapping[str, Any]) -> list[Figure]:
-    """Figures of a :class:`SchedTracer` result: periods late in the trace, and per hop."""
+    """Return the figures of a :class:`SchedTracer` result: late periods, and per hop."""
     if 'note' in table:
         return [figure(label, f'sched trace: {table["note"]}', None)]
     from fj_control.tools.schedtrace import HOPS, PLANT_INTERVAL
