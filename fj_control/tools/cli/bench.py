@@ -1304,7 +1304,8 @@ def main(argv: list[str] | None = None) -> int:
                f'{platform.python_implementation()} {platform.python_version()}, '
                f'{platform.system()} {platform.release()}')
     print(f'machine: {machine}', flush=True)
-    started = datetime.datetime.now(datetime.UTC)
+    # The commit and the time the figures were measured at: taken before the sections run.
+    started, commit = datetime.datetime.now(datetime.UTC), source_commit()
     figures: list[Figure] = []
     for name in chosen:
         start = time.perf_counter()
@@ -1315,7 +1316,7 @@ def main(argv: list[str] | None = None) -> int:
     print('\n'.join(format_table(figures)))
     if args.json:
         args.json.write_text(json.dumps(
-            {'machine': machine, 'sections': chosen, 'commit': source_commit(),
+            {'machine': machine, 'sections': chosen, 'commit': commit,
              'date': started.strftime('%Y-%m-%d %H:%M UTC'),
              'figures': [asdict(f) for f in figures]}, indent=2) + '\n')
     return 0
