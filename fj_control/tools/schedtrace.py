@@ -26,10 +26,10 @@ thread wakes most (fj's loopback profile puts all data on UDP). A command period
 interval between two command sends, the sum of the interval between the two plant wake-ups
 that started them and of each hop's change from the first chain to the second; for each
 period longer than ``late_factor`` nominal periods :func:`hop_table` names the term that
-grew most (the plant's wake interval beyond nominal counts as one). A hop's "runs" is the
-run in which the thread did the hop's last act, so a thread preempted within a hop has its
-wait counted before that run: in the main delay for the controller, in the plant's wake
-interval for the plant, never in a work term. The trace itself costs CPU
+grew most (the plant's wake interval beyond nominal counts as one). A work term starts at
+the run in which the thread finished the hop, so for a thread preempted within its work the
+wait, and the work done before it, count in the term before: the main delay for the
+controller, the plant's wake interval for the plant. The trace itself costs CPU
 (every switch is an event), so a traced window has more late periods than an untraced run:
 the table says where they come from, not how many there are without the trace.
 """
