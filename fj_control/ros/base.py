@@ -53,7 +53,14 @@ class FjNode(Node):
         super().__init__(self.NODE_NAME, **kwargs)
         self.timing: Any = None
         self.done: Future | None = None
+        #: Loop timers the process's spin loop may pace itself (:mod:`fj_control.ros.pacing`).
+        self.paced_timers: list[Any] = []
         self.params = SchemaParameters(self, self.NODE_NAME, self.on_parameters_changed)
+
+    def pace(self, timer: Any) -> Any:
+        """Mark ``timer`` as this node's loop timer, for the spin loop to pace; return it."""
+        self.paced_timers.append(timer)
+        return timer
 
     @property
     def loop(self) -> LoopParams:

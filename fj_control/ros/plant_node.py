@@ -258,7 +258,7 @@ class FreeRunning:
         self.behind_s = 0.0
         self.zero_torque_periods = 0
         self._warn_overrun = Throttled(node.get_logger())
-        self.timer = node.create_timer(node.dt, self.tick)
+        self.timer = node.pace(node.create_timer(node.dt, self.tick))
 
     def command(self, value: float, received_at: int | None) -> None:
         """Take a valid command that arrived at ``received_at`` (monotonic ns; None: now)."""

@@ -11,6 +11,7 @@ import argparse
 from collections.abc import Callable, Sequence
 import contextlib
 import faulthandler
+from functools import partial
 import os
 import signal
 import sys
@@ -26,6 +27,7 @@ from rclpy.utilities import remove_ros_args
 
 from fj_control.ros import realtime
 from fj_control.ros.base import FjNode, ManagedNode
+from fj_control.ros.pacing import pace_timers, Pacer
 from fj_control.ros.parameters import help_lines, StartupError
 
 #: Longest wait of one spin: how soon a node with nothing to do sees a signal.
@@ -207,8 +209,12 @@ def spin_nodes(node_classes: Sequence[type], argv: Sequence[str],
         # hold a CPU from the running graph's loops of equal priority whenever a node starts.
         autostart(ours)
         idle = start_realtime(ours)
+        # The nodes' loop timers are run by this loop on the steady clock (pacing).
+        ticks = pace_timers([t for n in ours for t in n.paced_timers], time.monotonic_ns())
+        spin_once = (partial(Pacer(ticks).spin_once, executor) if ticks
+                     else executor.spin_once)
         while stop.signal is None and rclpy.ok() and not any(d.done() for d in done):
-            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+            spin_once(timeout_sec=SPIN_TIMEOUT_S)
             if idle is not None:
                 idle()  # between callbacks: a collection here delays no callback under way
     except StartupError as exc:

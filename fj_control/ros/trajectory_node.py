@@ -141,7 +141,7 @@ class TrajectoryNode(ManagedNode):
         if self.lockstep:
             self.clock_sub = subscription(self, Clock, '/clock', self._on_clock)
         else:
-            self.timer = self.create_timer(self.dt_ns * 1e-9, self._tick)
+            self.timer = self.pace(self.create_timer(self.dt_ns * 1e-9, self._tick))
         self.joint_trajectory_sub = self.create_subscription(
             JointTrajectory, JOINT_TRAJECTORY_TOPIC, self._on_joint_trajectory, TRAJECTORY_QOS)
         # The first log call of a process is slow (docs/performance.md): pay it here, not at
