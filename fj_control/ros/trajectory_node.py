@@ -4,7 +4,8 @@ Trajectory node: publishes the desired link motion y_d, y_d', y_d'' on ``referen
 ``reference`` is a JointState with name [link_joint], position y_d, velocity y_d' and effort
 y_d'' (an acceleration).
 
-Free-running: a timer at ``rate_hz`` publishes y_d(t) stamped with the node's clock. When
+Free-running: a timer at ``rate_hz`` (paced by the process's spin loop,
+:mod:`fj_control.ros.pacing`) publishes y_d(t) stamped with the node's clock. When
 t = 0 of the configured trajectory (``trajectory.kind``) is depends on ``start``: ``command``
 (default) holds y_d(0) until the first valid ``torque_command`` arrives (finite, within
 ``effort_limit``; others are counted and warned about), so that the reference starts with the
