@@ -11,8 +11,9 @@ answers), or ``torque_command``
 than ``command_timeout`` when it arrives is rejected as stale.
 
 Free-running (``lockstep: false``): physics does not wait for a late timer. A timer at
-``rate_hz`` ticks (paced by the process's spin loop, :mod:`fj_control.ros.pacing`); each tick integrates exactly the steady-clock (monotonic) time elapsed
-since the previous one, however long (a late tick, a stall of the process), with the torque
+``rate_hz`` ticks (paced by the process's spin loop, :mod:`fj_control.ros.pacing`); each
+tick integrates exactly the steady-clock (monotonic) time elapsed since the previous one,
+however long (a late tick, a stall of the process), with the torque
 held piecewise: the command in force until the newest command's arrival (the receive time
 DDS reports), that command from then on, and zero from the moment a command becomes older
 than ``command_timeout`` (zero, too, before the first command). The interval is integrated
