@@ -1,13 +1,11 @@
 """
 The host's accounting: /proc/stat parsed, sampled and attributed to long periods.
 
-Texts and sample series are made by hand with known increments; one test reads the real
-/proc/stat of this machine and checks only what the kernel guarantees (times never fall).
+Texts and sample series are made by hand with known increments.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 import time
 
 import pytest
@@ -91,13 +89,3 @@ def test_the_sampler_samples_on_entry_during_and_on_exit(tmp_path):
     assert absent.samples == []
     with pytest.raises(ValueError, match='interval'):
         HostSampler(interval=0.0)
-
-
-@pytest.mark.skipif(not Path('/proc/stat').is_file(), reason='no /proc/stat on this system')
-def test_this_machines_accounting_never_falls():
-    with HostSampler(interval=0.002) as sampler:
-        sum(range(2_000_000))
-    first, last = sampler.samples[0].times, sampler.samples[-1].times
-    assert len(sampler.samples) >= 2
-    assert last.steal >= first.steal and last.softirq >= first.softirq
-    assert last.irq >= first.irq

@@ -291,7 +291,7 @@ def _closed_loop_through_the_node(r, scenario_files, off_s, at_s=3.0):
     node's handlers (stamped alike), the torque it publishes drives the plant for the period.
     At ``at_s`` the node is deactivated through its lifecycle (what ChangeState calls), for
     ``off_s``, then activated again. Return (steady peak |tau| over [1 s, at_s), peak |tau|
-    within T1 of the re-activation, T1).
+    within T1 of the re-activation).
     """
     loop = closed_loop(scenario_files)
     plant, sensors, est, traj = loop.plant, loop.sensors, loop.estimator, loop.trajectory
@@ -332,7 +332,7 @@ def _closed_loop_through_the_node(r, scenario_files, off_s, at_s=3.0):
         plant.step(tau, dt)
     times, torques = np.array(times), np.array(torques)
     steady = torques[(times >= 1.0) & (times < at_s)].max()
-    return steady, torques[(times >= on) & (times < on + t1)].max(), t1
+    return steady, torques[(times >= on) & (times < on + t1)].max()
 
 
 @pytest.mark.parametrize('scenario, off_s', [('step', 0.5), ('sine', 0.002)])
@@ -345,9 +345,8 @@ def test_a_re_activation_through_the_lifecycle_has_no_torque_jump(rig, scenario,
     r = rig(reference_blend='nonic', bound_widening='saturation')
     files = [str(CONFIG / 'default.yaml'), *([str(CONFIG / 'scenario_step.yaml')]
                                              if scenario == 'step' else [])]
-    steady, peak, _ = _closed_loop_through_the_node(r, files, off_s)
+    steady, peak = _closed_loop_through_the_node(r, files, off_s)
     assert peak <= 1.5 * steady, (steady, peak)
-
 
 
 def test_a_re_activation_behind_a_moving_reference_through_the_lifecycle_costs_more(rig):
@@ -355,5 +354,5 @@ def test_a_re_activation_behind_a_moving_reference_through_the_lifecycle_costs_m
     # 0.1 s behind sin 2t, catching up within T1 costs several times the steady peak, as
     # offline.
     r = rig(reference_blend='nonic', bound_widening='saturation')
-    steady, peak, _ = _closed_loop_through_the_node(r, [str(CONFIG / 'default.yaml')], 0.1)
+    steady, peak = _closed_loop_through_the_node(r, [str(CONFIG / 'default.yaml')], 0.1)
     assert peak > 3.0 * steady, (steady, peak)

@@ -12,8 +12,8 @@ simulated time (``use_sim_time``) stays a timer, and a node spun by any other ex
 (the tests) keeps its timer as created.
 
 Ticks keep their phase: after a stall the next tick is the next one on the original grid,
-one call for all the periods missed (as an rclpy timer does), and the callbacks count
-them in :attr:`PacedTick.missed`.
+one call for all the periods missed (as an rclpy timer does); :attr:`PacedTick.missed`
+counts the periods that had no call of their own.
 """
 
 from __future__ import annotations

@@ -45,6 +45,8 @@ from typing import Any
 
 import numpy as np
 
+from fj_control.core.loop_metrics import LATE_FACTOR
+
 #: The hops of the module table, in chain order.
 HOPS = ('plant work', 'receive delay', 'receive work', 'main delay', 'main work')
 #: The hops that are a thread's own work (the others are waits: scheduling delays, the timer).
@@ -134,7 +136,7 @@ def command_chains(trace: SchedTrace, threads: Mapping[int, tuple[int, str]],
     return np.asarray(rows) if rows else empty
 
 
-def hop_table(chains: np.ndarray, nominal_period: float, late_factor: float = 1.2
+def hop_table(chains: np.ndarray, nominal_period: float, late_factor: float = LATE_FACTOR
               ) -> dict[str, Any]:
     """
     Per-hop statistics of :func:`command_chains`' rows, and what made the late periods.

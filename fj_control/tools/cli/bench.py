@@ -421,8 +421,8 @@ def graph_figures(label: str, analysis: Mapping[str, Any], cpu: Mapping[str, Any
     plant_share = timing.get('plant', {}).get('late_share')
     out.append(figure(label, 'plant: periods within 1.2x nominal, %',
                       None if plant_share is None else 100.0 * (1.0 - plant_share)))
-    long, periods, rate = ctl.get('long_periods'), ctl.get('periods'), ctl.get('rate_hz')
-    minutes = periods / rate / 60.0 if periods and rate else None
+    long, periods = ctl.get('long_periods'), ctl.get('periods')
+    minutes = periods / ctl_rate / 60.0 if periods and ctl_rate else None
     if beside_hog:
         longest = ctl.get('period_max')
         out.append(figure(label, 'controller: longest period, ms',
@@ -528,7 +528,9 @@ def _graph_run(args: argparse.Namespace, variant: str, tmp: Path,
     figures[at:at] = [figure(label, 'CPU total in the steady state, cores',
                              None if steady is None else sum(steady.values()), '<=', 1.2)]
     if tracer is not None:
-        figures.extend(sched_figures(label, tracer.result()))
+        from fj_control.config.schema import load_node
+        nominal = 1.0 / load_node(files, 'controller')['loop'].rate_hz
+        figures.extend(sched_figures(label, tracer.result(nominal)))
     if status != 0:
         figures.append(figure(label, f'fj-run exit status (see {log})', status, '==', 0))
     return figures
@@ -573,7 +575,7 @@ class SchedTracer:
              f'{self.seconds:g}'], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE)
 
-    def result(self) -> dict[str, Any]:
+    def result(self, nominal_period: float) -> dict[str, Any]:
         """Wait for perf; return the hop table of the trace (or ``{'note': why not}``)."""
         from fj_control.tools.schedtrace import command_chains, hop_table, parse_timehist
         if self.proc is None:
@@ -594,7 +596,7 @@ class SchedTracer:
             return {'note': 'perf sched timehist did not end within 600 s'}
         chains = command_chains(parse_timehist(text.splitlines()), self.threads,
                                 self.pids['plant'], self.pids['controller'])
-        return hop_table(chains, 1e-3)
+        return hop_table(chains, nominal_period)
 
 
 def sched_figures(label: str, table: Mapping[str, Any]) -> list[Figure]:
